@@ -1,0 +1,143 @@
+"""MMRNet: modality backbones -> fusion -> one FPN -> RPN -> box and mask heads.
+
+The forward pass is split in two so that the three passes of an MC-scored request
+(fused, RGB-only, depth-only) share one computation of each backbone:
+``extract`` runs the backbones, ``detect`` runs fusion and everything after it
+for a given modality presence.
+"""
+
+from __future__ import annotations
+
+from collections import OrderedDict
+
+import torch
+from torch import nn
+from torchvision.models.detection.anchor_utils import AnchorGenerator
+from torchvision.models.detection.faster_rcnn import FastRCNNConvFCHead, FastRCNNPredictor
+from torchvision.models.detection.image_list import ImageList
+from torchvision.models.detection.mask_rcnn import MaskRCNNHeads, MaskRCNNPredictor
+from torchvision.models.detection.roi_heads import RoIHeads
+from torchvision.models.detection.rpn import RegionProposalNetwork, RPNHead
+from torchvision.ops import FeaturePyramidNetwork, MultiScaleRoIAlign
+from torchvision.ops.feature_pyramid_network import LastLevelMaxPool
+
+from model_export.model.backbone import FEATURE_NAMES, ResNetTrunk, group_norm
+from model_export.model.config import MODALITIES, ModelConfig
+from model_export.model.fusion import ConcatFusion, SingleModality, SoftGateFusion
+
+Features = OrderedDict[str, torch.Tensor]
+Detections = list[dict[str, torch.Tensor]]
+
+IN_CHANNELS = {"rgb": 3, "depth": 1}
+
+
+class MMRNet(nn.Module):
+    def __init__(self, config: ModelConfig) -> None:
+        super().__init__()
+        self.config = config
+        c = config
+        self.backbones = nn.ModuleDict(
+            {m: ResNetTrunk(IN_CHANNELS[m], c.backbone_depth) for m in c.modalities}
+        )
+        trunk_channels = next(iter(self.backbones.values())).out_channels
+        if c.variant == "gated":
+            self.fusion: nn.Module = SoftGateFusion(trunk_channels, len(MODALITIES))
+        elif c.variant == "concat":
+            self.fusion = ConcatFusion(trunk_channels, len(MODALITIES))
+        else:
+            self.fusion = SingleModality(trunk_channels)
+        self.fpn = FeaturePyramidNetwork(
+            self.fusion.out_channels, c.fpn_channels, LastLevelMaxPool(), norm_layer=group_norm
+        )
+        anchors = AnchorGenerator(
+            sizes=tuple((s,) for s in c.anchor_sizes),
+            aspect_ratios=((0.5, 1.0, 2.0),) * len(c.anchor_sizes),
+        )
+        self.rpn = RegionProposalNetwork(
+            anchors,
+            RPNHead(c.fpn_channels, anchors.num_anchors_per_location()[0]),
+            fg_iou_thresh=0.7,
+            bg_iou_thresh=0.3,
+            batch_size_per_image=c.rpn_batch_per_image,
+            positive_fraction=0.5,
+            pre_nms_top_n={"training": c.rpn_pre_nms_train, "testing": c.rpn_pre_nms_test},
+            post_nms_top_n={"training": c.rpn_post_nms_train, "testing": c.rpn_post_nms_test},
+            nms_thresh=0.7,
+        )
+        pool_names = list(FEATURE_NAMES)
+        self.roi_heads = RoIHeads(
+            box_roi_pool=MultiScaleRoIAlign(pool_names, output_size=7, sampling_ratio=2),
+            box_head=FastRCNNConvFCHead(
+                (c.fpn_channels, 7, 7),
+                [c.fpn_channels],
+                [c.box_head_dim],
+                norm_layer=group_norm,
+            ),
+            box_predictor=FastRCNNPredictor(c.box_head_dim, c.num_classes),
+            fg_iou_thresh=0.5,
+            bg_iou_thresh=0.5,
+            batch_size_per_image=c.roi_batch_per_image,
+            positive_fraction=0.25,
+            bbox_reg_weights=None,
+            score_thresh=c.score_threshold,
+            nms_thresh=0.5,
+            detections_per_img=c.detections_per_image,
+            mask_roi_pool=MultiScaleRoIAlign(pool_names, output_size=14, sampling_ratio=2),
+            mask_head=MaskRCNNHeads(
+                c.fpn_channels, [c.fpn_channels] * c.mask_head_layers, 1, norm_layer=group_norm
+            ),
+            mask_predictor=MaskRCNNPredictor(c.fpn_channels, c.fpn_channels, c.num_classes),
+        )
+
+    def extract(
+        self, rgb: torch.Tensor, depth: torch.Tensor, presence: torch.Tensor
+    ) -> list[Features]:
+        """Run each backbone once; an absent modality's features are zeroed.
+
+        rgb [B, 3, H, W], depth [B, 1, H, W], presence [B, 2] (rgb, depth) of 0/1.
+        """
+        inputs = {"rgb": rgb, "depth": depth}
+        out = []
+        for name, backbone in self.backbones.items():
+            p = presence[:, MODALITIES.index(name)][:, None, None, None]
+            feats = backbone(inputs[name] * p)
+            out.append(OrderedDict((k, v * p) for k, v in feats.items()))
+        return out
+
+    def detect(
+        self,
+        features: list[Features],
+        presence: torch.Tensor,
+        image_shape: tuple[int, int],
+        targets: list[dict[str, torch.Tensor]] | None = None,
+    ) -> tuple[Detections, dict[str, torch.Tensor], dict[str, torch.Tensor]]:
+        """Fusion -> FPN -> RPN -> RoI heads for one modality presence.
+
+        Returns (detections, losses, gate weights per scale). Detection masks are
+        box-frame probabilities [N, 1, 28, 28], not pasted into the image.
+        """
+        fused, gate_weights = self.fusion(features, presence)
+        pyramid = self.fpn(fused)
+        batch = presence.shape[0]
+        anchor_ref = next(iter(pyramid.values()))
+        images = ImageList(
+            anchor_ref.new_zeros((batch, 1, *image_shape)), [image_shape] * batch
+        )
+        proposals, rpn_losses = self.rpn(images, pyramid, targets)
+        detections, roi_losses = self.roi_heads(pyramid, proposals, images.image_sizes, targets)
+        return detections, {**rpn_losses, **roi_losses}, gate_weights
+
+    def forward(
+        self,
+        rgb: torch.Tensor,
+        depth: torch.Tensor,
+        presence: torch.Tensor,
+        targets: list[dict[str, torch.Tensor]] | None = None,
+    ) -> tuple[Detections, dict[str, torch.Tensor]]:
+        features = self.extract(rgb, depth, presence)
+        detections, losses, _ = self.detect(features, presence, rgb.shape[-2:], targets)
+        return detections, losses
+
+
+def build_model(config: ModelConfig | None = None) -> MMRNet:
+    return MMRNet(config or ModelConfig())

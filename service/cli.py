@@ -1,0 +1,64 @@
+"""The `mmrnet` command line: one entry point, one subcommand per job.
+
+Each subcommand lives in its own module exposing ``add_arguments(parser)`` and
+``run(args) -> int``. Modules keep heavy imports (torch, pybullet, onnxruntime)
+inside ``run`` so that ``mmrnet --help`` works on a serving-only install.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+from collections.abc import Sequence
+
+# subcommand -> (module, one-line help)
+COMMANDS: dict[str, tuple[str, str]] = {
+    "sim": ("model_export.sim.cli", "generate a physics-simulated RGB-D bin-picking dataset"),
+    "convert-metagraspnet": (
+        "model_export.data.metagraspnet",
+        "convert a MetaGraspNet simulated scene folder to this project's dataset layout",
+    ),
+    "train": ("model_export.train", "train an MMRNet variant"),
+    "export": ("model_export.export", "export a trained checkpoint to ONNX with its model card"),
+    "eval": ("model_export.evaluate", "evaluate a model: COCO AP per condition and MC scores"),
+    "study": ("model_export.study", "reproduce the paper's study on the simulated data"),
+    "serve": ("service.api.serve", "run the HTTP inference service"),
+}
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="mmrnet",
+        description="MMRNet: multimodal (RGB-D) instance segmentation with consistency scores.",
+    )
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    for name, (module_name, help_text) in COMMANDS.items():
+        try:
+            module = importlib.import_module(module_name)
+        except ModuleNotFoundError as exc:  # a module not written yet, or an extra not installed
+            if exc.name and exc.name.startswith(("model_export", "service")):
+                continue
+            raise
+        cmd = sub.add_parser(
+            name,
+            help=help_text,
+            description=(module.__doc__ or help_text).strip().splitlines()[0],
+            formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+        )
+        module.add_arguments(cmd)
+        cmd.set_defaults(_run=module.run)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        return int(args._run(args) or 0)
+    except KeyboardInterrupt:
+        print("interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

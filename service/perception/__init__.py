@@ -1,0 +1,1 @@
+"""Perception primitives shared by training, evaluation and serving (numpy + OpenCV only)."""

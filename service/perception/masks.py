@@ -1,0 +1,69 @@
+"""Mask geometry: pasting box-frame mask probabilities into an image, and COCO RLE."""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+from pycocotools import mask as mask_utils
+
+
+def paste_masks(
+    boxes: np.ndarray,
+    masks: np.ndarray,
+    height: int,
+    width: int,
+    threshold: float = 0.5,
+    scale: tuple[float, float] = (1.0, 1.0),
+) -> np.ndarray:
+    """Paste [N, M, M] box-frame mask probabilities into bool [N, height, width] masks.
+
+    ``boxes`` are xyxy in the coordinates the masks were predicted in; ``scale`` =
+    (sy, sx) maps them to the output image, so masks are pasted once, directly at
+    the resolution the caller needs.
+    """
+    out = np.zeros((len(boxes), height, width), dtype=bool)
+    sy, sx = scale
+    for i, (box, prob) in enumerate(zip(boxes, masks, strict=True)):
+        x0, y0, x1, y1 = box[0] * sx, box[1] * sy, box[2] * sx, box[3] * sy
+        ix0, iy0 = max(int(np.floor(x0)), 0), max(int(np.floor(y0)), 0)
+        ix1, iy1 = min(int(np.ceil(x1)), width), min(int(np.ceil(y1)), height)
+        if ix1 <= ix0 or iy1 <= iy0:
+            continue
+        bw, bh = max(x1 - x0, 1e-3), max(y1 - y0, 1e-3)
+        m = prob.shape[0]
+        # Affine map from the box-frame grid to image pixels (pixel centres), as RoIAlign samples.
+        affine = np.array(
+            [[bw / m, 0, x0 - ix0 + bw / (2 * m) - 0.5], [0, bh / m, y0 - iy0 + bh / (2 * m) - 0.5]],
+            dtype=np.float32,
+        )
+        warped = cv2.warpAffine(
+            prob.astype(np.float32),
+            affine,
+            (ix1 - ix0, iy1 - iy0),
+            flags=cv2.INTER_LINEAR,
+            borderMode=cv2.BORDER_CONSTANT,
+            borderValue=0.0,
+        )
+        out[i, iy0:iy1, ix0:ix1] = warped > threshold
+    return out
+
+
+def encode_rle(masks: np.ndarray) -> list[dict]:
+    """bool [N, H, W] -> COCO compressed RLEs with ``counts`` as str (JSON-ready)."""
+    if len(masks) == 0:
+        return []
+    rles = mask_utils.encode(np.asfortranarray(masks.transpose(1, 2, 0).astype(np.uint8)))
+    for rle in rles:
+        rle["counts"] = rle["counts"].decode("ascii")
+    return rles
+
+
+def decode_rle(rles: list[dict]) -> np.ndarray:
+    """COCO RLEs (``counts`` str or bytes) -> bool [N, H, W]."""
+    if not rles:
+        return np.zeros((0, 0, 0), dtype=bool)
+    fixed = [
+        {**r, "counts": r["counts"].encode("ascii") if isinstance(r["counts"], str) else r["counts"]}
+        for r in rles
+    ]
+    return mask_utils.decode(fixed).transpose(2, 0, 1).astype(bool)
