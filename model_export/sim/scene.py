@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import colorsys
 import os
+import sys
 import tempfile
 import time
 from dataclasses import dataclass, field
@@ -34,6 +35,7 @@ SETTLE_CHECK_EVERY = 15
 SETTLE_LIN_VEL = 0.03  # m/s: below this for every object the pile is considered settled
 SETTLE_ANG_VEL = 0.5  # rad/s
 BASE_MESH_SCALE = 0.015  # the scale random_urdfs/*.urdf use for their meshes (~9 cm objects)
+TEXTURE_BANK = 32  # distinct busy tray textures (tinted per scene, so the look varies more)
 TRAY_HALF_INNER = 0.17  # objects are dropped over +-this (m) around the tray centre
 
 
@@ -57,9 +59,9 @@ class SceneSimulator:
     """Owns one pybullet client; renders scenes on demand. One per worker process."""
 
     def __init__(self) -> None:
-        import pybullet as p
         import pybullet_data
 
+        p = _import_pybullet()
         self.p = p
         self.data_path = pybullet_data.getDataPath()
         self.client = p.connect(p.DIRECT)
@@ -99,12 +101,22 @@ class SceneSimulator:
         p.changeVisualShape(tray, -1, rgbaColor=[*tint, 1.0], physicsClientId=c)
         if rng.random() < 0.4:
             # A busy tray texture makes RGB alone harder; the tray mesh has UVs, objects don't.
-            tex = (busy_texture(rng, 128, 128) * 255).astype(np.uint8)
-            path = os.path.join(self.tmpdir, f"tray_{os.getpid()}.png")
-            cv2.imwrite(path, tex[:, :, ::-1])
-            tex_id = p.loadTexture(path, physicsClientId=c)
-            os.remove(path)
+            tex_id = p.loadTexture(
+                self._tray_texture(int(rng.integers(0, TEXTURE_BANK))), physicsClientId=c
+            )
             p.changeVisualShape(tray, -1, textureUniqueId=tex_id, physicsClientId=c)
+
+    def _tray_texture(self, k: int) -> str:
+        """Path of bank texture ``k``, written on first use.
+
+        pybullet caches textures by file name across resetSimulation, so a name must always
+        hold the same pixels: content depends on ``k`` alone, and the bank bounds the cache.
+        """
+        path = os.path.join(self.tmpdir, f"tray_texture_{k:02d}.png")
+        if not os.path.exists(path):
+            tex = busy_texture(np.random.default_rng([0x7EC, k]), 128, 128)
+            cv2.imwrite(path, np.rint(tex[:, :, ::-1] * 255).astype(np.uint8))
+        return path
 
     def _drop_objects(self, rng: np.random.Generator, split: str) -> list[dict[str, Any]]:
         """Create 3-20 objects above the tray without initial overlap; return their specs."""
@@ -274,6 +286,7 @@ class SceneSimulator:
             "edge_jump_m": rng.uniform(0.008, 0.02),
             "edge_drop": rng.uniform(0.3, 0.8),
             "speckle": rng.uniform(0.0005, 0.004),
+            "fx": intr["fx"],
         }
         depth_mm = sensor_depth(rng, depth, behind_depth, layers, highlights, sensor_params)
         t4 = time.perf_counter()
@@ -290,6 +303,22 @@ class SceneSimulator:
                 "settle_steps": float(steps),
             },
         )
+
+
+def _import_pybullet() -> Any:
+    """Import pybullet without its "pybullet build time" banner on stderr (once per worker)."""
+    if "pybullet" in sys.modules:
+        return sys.modules["pybullet"]
+    sys.stderr.flush()
+    saved, devnull = os.dup(2), os.open(os.devnull, os.O_WRONLY)
+    try:
+        os.dup2(devnull, 2)  # the banner goes straight to fd 2 from C, not via sys.stderr
+        import pybullet
+    finally:
+        os.dup2(saved, 2)
+        os.close(saved)
+        os.close(devnull)
+    return pybullet
 
 
 def _random_colour(

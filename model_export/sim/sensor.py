@@ -131,7 +131,7 @@ def _highlights(rng: np.random.Generator, mask: np.ndarray, strength: float) -> 
     out = np.zeros((hh, ww), np.float32)
     for _ in range(int(rng.integers(1, 4))):
         i = int(rng.integers(0, len(ys)))
-        sigma = max(1.5, rng.uniform(0.1, 0.3) * min(hh, ww))
+        sigma = max(1.5, rng.uniform(0.08, 0.25) * min(hh, ww))
         out += np.exp(-((yy - ys[i]) ** 2 + (xx - xs[i]) ** 2) / (2 * sigma**2))
     return (np.clip(out * strength, 0, 1) * mask).astype(np.float32)
 
@@ -171,7 +171,7 @@ def sensor_depth(
         elif layer.material == "specular":
             hl = highlights.get(k)
             if hl is not None:
-                invalid |= m & (hl > 0.5)
+                invalid |= m & (hl > 0.7)  # saturated highlight: no IR return
             invalid |= m & (hole_field < layer.params["hole_frac"])
             # Multipath: the reflected ray travels further, so the reading is too deep.
             wrong = m & (alt_field < layer.params["wrong_frac"])
@@ -180,11 +180,16 @@ def sensor_depth(
     zf = np.where(finite, z, 0.0).astype(np.float32)
     sigma = params["noise_k"] * zf * zf
     z = zf + rng.standard_normal((h, w), dtype=np.float32) * sigma
-    # Depth discontinuities: local max - min over 3x3 of the exact depth, far side included.
+    # Depth discontinuities: local max - min of the exact depth, far side included.
     zc = np.where(finite, depth_m, DEPTH_MAX_M).astype(np.float32)
-    k3 = np.ones((3, 3), np.uint8)
-    jump = cv2.dilate(zc, k3) - cv2.erode(zc, k3)
-    edges = jump > params["edge_jump_m"]
+    # The dropout band widens with resolution so it covers the same angle at any image size.
+    r = 1 + w // 640
+    kernel = np.ones((2 * r + 1, 2 * r + 1), np.uint8)
+    jump = cv2.dilate(zc, kernel) - cv2.erode(zc, kernel)
+    # A true discontinuity, not a steep slope: allow up to ~70 degrees of slope over the
+    # window (3 x its width in pixel footprints z / fx) on top of the jump threshold.
+    slope_tol = 3.0 * (2 * r) * zc / params["fx"]
+    edges = jump > params["edge_jump_m"] + slope_tol
     invalid |= edges & (rng.random((h, w), dtype=np.float32) < params["edge_drop"])
     invalid |= rng.random((h, w), dtype=np.float32) < params["speckle"]
     invalid |= ~finite | (z < DEPTH_MIN_M) | (z >= DEPTH_MAX_M)
