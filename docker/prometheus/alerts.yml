@@ -1,0 +1,172 @@
+# Alert rules for the MMRNet inference service.
+#
+# Metric names are the ones in docs/contracts.md section 4 (the service's GET /metrics).
+# Every alert here has a firing and a not-firing case in alerts_test.yml:
+#   promtool check rules docker/prometheus/alerts.yml
+#   promtool test rules docker/prometheus/alerts_test.yml
+#
+# Thresholds are the defaults an operator tunes per installation; each one is stated in the
+# alert's description so the on-call person knows what was crossed. The runbook for each alert
+# is in docs/operations.md ("Alerts").
+groups:
+  - name: mmrnet.recording
+    rules:
+      # Image-level multimodal consistency (MC) median per kind (box, mask) over 10 minutes.
+      - record: mmrnet:image_mc_score:median10m
+        expr: >
+          histogram_quantile(0.5,
+            sum by (job, kind, le) (rate(mmrnet_image_mc_score_bucket{job="mmrnet"}[10m])))
+      # Fraction of detected objects flagged not safe to pick, over 10 minutes.
+      - record: mmrnet:unsafe_object_ratio:rate10m
+        expr: >
+          sum by (job) (rate(mmrnet_unsafe_objects_total{job="mmrnet"}[10m]))
+          /
+          sum by (job) (rate(mmrnet_objects_total{job="mmrnet"}[10m]))
+      # p95 request latency per endpoint over 5 minutes.
+      - record: mmrnet:request_duration_seconds:p95_5m
+        expr: >
+          histogram_quantile(0.95,
+            sum by (job, endpoint, le) (rate(mmrnet_request_duration_seconds_bucket{job="mmrnet"}[5m])))
+
+  - name: mmrnet.alerts
+    rules:
+      - alert: MMRNetTargetDown
+        expr: up{job="mmrnet"} == 0
+        for: 1m
+        labels:
+          severity: critical
+        annotations:
+          summary: "MMRNet service {{ $labels.instance }} is down"
+          description: >-
+            Prometheus has failed to scrape {{ $labels.instance }} (job {{ $labels.job }})
+            for more than 1 minute: the service is not running, not reachable, or /metrics is
+            failing. Check the container (`docker compose ps mmrnet`, `docker compose logs mmrnet`),
+            then GET /healthz and /readyz on the service. Until it is back, no segmentation
+            requests are served and the pick cell must not rely on it.
+
+      - alert: MMRNetTargetMissing
+        expr: absent(up{job="mmrnet"})
+        for: 5m
+        labels:
+          severity: critical
+        annotations:
+          summary: "No MMRNet scrape target is configured or discovered"
+          description: >-
+            Prometheus has had no `up` series for job "mmrnet" for 5 minutes, so none of the
+            other MMRNet alerts can fire. Check the scrape_configs in prometheus.yml
+            (target mmrnet:8000 in the compose stack) and Prometheus's /targets page.
+
+      - alert: MMRNetImageMCLow
+        expr: >
+          histogram_quantile(0.5,
+            sum by (job, kind, le) (rate(mmrnet_image_mc_score_bucket{job="mmrnet"}[10m])))
+          < 0.5
+          and on (job, kind)
+          sum by (job, kind) (increase(mmrnet_image_mc_score_count{job="mmrnet"}[10m])) >= 10
+        for: 10m
+        labels:
+          severity: warning
+        annotations:
+          summary: "Median image MC ({{ $labels.kind }}) is {{ $value | printf \"%.2f\" }}, below 0.5"
+          description: >-
+            Over the last 10 minutes the median image-level multimodal consistency score for
+            {{ $labels.kind }} predictions was {{ $value | printf "%.2f" }} (threshold 0.5, at
+            least 10 fused requests). The RGB and depth branches disagree about what is in the
+            bin: typically one camera is degraded (dirty lens, exposure, depth holes,
+            miscalibration) or the bin holds items the model has not learnt (new SKU,
+            transparent or specular packaging). Open the reliability dashboard (GET /dashboard),
+            look at recent requests' overlays and per-modality MC to see which sensor disagrees,
+            and inspect that camera. If the items are new, collect scenes for retraining.
+
+      - alert: MMRNetUnsafeObjectRateHigh
+        expr: >
+          sum by (job) (rate(mmrnet_unsafe_objects_total{job="mmrnet"}[10m]))
+          / sum by (job) (rate(mmrnet_objects_total{job="mmrnet"}[10m]))
+          > 0.3
+          and on (job)
+          sum by (job) (increase(mmrnet_objects_total{job="mmrnet"}[10m])) >= 20
+        for: 10m
+        labels:
+          severity: warning
+        annotations:
+          summary: "{{ $value | humanizePercentage }} of detected objects are not safe to pick"
+          description: >-
+            Over the last 10 minutes {{ $value | humanizePercentage }} of detected objects were
+            flagged pick_safe=false (threshold 30%, at least 20 objects). Picks are being
+            skipped, so throughput drops. See which reasons dominate in Grafana ("Unsafe objects
+            by reason", metric mmrnet_unsafe_objects_total by reason) or on the reliability
+            dashboard: low MC points to a sensor or unfamiliar items, degraded mode points to a
+            missing camera (see MMRNetModalityUnavailable).
+
+      - alert: MMRNetModalityUnavailable
+        expr: >
+          sum by (job, modality) (rate(mmrnet_modality_unavailable_total{job="mmrnet"}[1m]))
+          / on (job) group_left
+          sum by (job) (rate(mmrnet_segment_mode_total{job="mmrnet"}[1m]))
+          > 0.5
+        for: 1m
+        labels:
+          severity: critical
+        annotations:
+          summary: "The {{ $labels.modality }} camera input has been unavailable for over 1 minute"
+          description: >-
+            For more than 1 minute most segmentation requests ({{ $value | humanizePercentage }})
+            arrived without a usable {{ $labels.modality }} image (missing, undecodable, or
+            rejected by the sensor-health check). The service runs in degraded single-modality
+            mode: there is no multimodal consistency check, so the degraded-mode policy decides
+            pick safety. Find the reason in mmrnet_modality_unavailable_total by reason or the
+            "last failure" field on the reliability dashboard, then check the
+            {{ $labels.modality }} camera, its cable and driver, and the client that uploads it.
+
+      - alert: MMRNetLatencyP95High
+        expr: >
+          histogram_quantile(0.95,
+            sum by (job, endpoint, le) (rate(mmrnet_request_duration_seconds_bucket{job="mmrnet", endpoint=~"/v1/segment.*"}[5m])))
+          > 0.5
+        for: 5m
+        labels:
+          severity: warning
+        annotations:
+          # The SLO is the service's MMRNET_LATENCY_SLO_S (default 0.5 s), which is also a bucket
+          # edge of mmrnet_request_duration_seconds, so this comparison is exact. Keep them equal.
+          summary: "p95 latency of {{ $labels.endpoint }} is {{ $value | humanizeDuration }} (SLO 0.5s)"
+          description: >-
+            The 95th percentile latency of {{ $labels.endpoint }} has been
+            {{ $value | humanizeDuration }} over the last 5 minutes, above the 0.5 s SLO, for 5
+            minutes. Check load (request rate and mmrnet_requests_in_flight in Grafana), which
+            stage is slow (mmrnet_stage_duration_seconds by stage: inference usually dominates),
+            and whether the host's CPU is shared with another job. Scale out replicas or reduce
+            the upload resolution; if requests are also being rejected see MMRNetRequestsRejected.
+
+      - alert: MMRNetRequestsRejected
+        expr: >
+          sum by (job, reason) (rate(mmrnet_rejected_requests_total{job="mmrnet"}[5m])) > 0
+        for: 5m
+        labels:
+          severity: warning
+        annotations:
+          summary: "MMRNet is rejecting requests ({{ $labels.reason }})"
+          description: >-
+            For 5 minutes the service has been answering some requests with 503 + Retry-After
+            (reason {{ $labels.reason }}, {{ $value | printf "%.2f" }} per second): its bounded
+            inference queue is full, more requests arrive than it can process. Clients retry,
+            so picks are delayed. Check the request rate and latency panels; add replicas or
+            CPU, or lower the client request rate. A sudden rise in per-request latency
+            (MMRNetLatencyP95High) is the usual cause.
+
+      - alert: MMRNetServerErrors
+        expr: >
+          sum by (job) (rate(mmrnet_requests_total{job="mmrnet", code=~"5..", code!="503"}[5m]))
+          / sum by (job) (rate(mmrnet_requests_total{job="mmrnet"}[5m]))
+          > 0.05
+        for: 5m
+        labels:
+          severity: critical
+        annotations:
+          summary: "{{ $value | humanizePercentage }} of MMRNet requests fail with a server error"
+          description: >-
+            Over the last 5 minutes {{ $value | humanizePercentage }} of requests ended with a
+            5xx other than the overload 503 (threshold 5%). Bad input is answered with 4xx, so
+            this is a bug or a broken model or runtime: read the service logs
+            (`docker compose logs mmrnet`), check GET /v1/model and /readyz, and roll back to
+            the last good image or model if it started after a deploy.

@@ -1,0 +1,346 @@
+# promtool unit tests for alerts.yml: a firing and a not-firing case for every alert.
+#   promtool test rules docker/prometheus/alerts_test.yml
+rule_files:
+  - alerts.yml
+
+evaluation_interval: 15s
+
+tests:
+  # ---------------------------------------------------------------- MMRNetTargetDown
+  - name: target down fires after 1 minute of failed scrapes
+    interval: 1m
+    input_series:
+      - series: 'up{job="mmrnet", instance="mmrnet:8000"}'
+        values: '1 0 0 0 0 0'
+    alert_rule_test:
+      - eval_time: 1m30s     # down for 30s: pending only
+        alertname: MMRNetTargetDown
+        exp_alerts: []
+      - eval_time: 3m
+        alertname: MMRNetTargetDown
+        exp_alerts:
+          - exp_labels:
+              severity: critical
+              job: mmrnet
+              instance: mmrnet:8000
+            exp_annotations:
+              summary: "MMRNet service mmrnet:8000 is down"
+              description: "Prometheus has failed to scrape mmrnet:8000 (job mmrnet) for more than 1 minute: the service is not running, not reachable, or /metrics is failing. Check the container (`docker compose ps mmrnet`, `docker compose logs mmrnet`), then GET /healthz and /readyz on the service. Until it is back, no segmentation requests are served and the pick cell must not rely on it."
+      - eval_time: 3m
+        alertname: MMRNetTargetMissing
+        exp_alerts: []
+
+  - name: target up does not fire
+    interval: 1m
+    input_series:
+      - series: 'up{job="mmrnet", instance="mmrnet:8000"}'
+        values: '1x10'
+      - series: 'up{job="other", instance="other:9100"}'
+        values: '0x10'
+    alert_rule_test:
+      - eval_time: 10m
+        alertname: MMRNetTargetDown
+        exp_alerts: []
+
+  # ---------------------------------------------------------------- MMRNetTargetMissing
+  - name: no mmrnet target at all fires after 5 minutes
+    interval: 1m
+    input_series:
+      - series: 'up{job="prometheus", instance="localhost:9090"}'
+        values: '1x10'
+    alert_rule_test:
+      - eval_time: 3m
+        alertname: MMRNetTargetMissing
+        exp_alerts: []
+      - eval_time: 6m
+        alertname: MMRNetTargetMissing
+        exp_alerts:
+          - exp_labels:
+              severity: critical
+              job: mmrnet
+            exp_annotations:
+              summary: "No MMRNet scrape target is configured or discovered"
+              description: "Prometheus has had no `up` series for job \"mmrnet\" for 5 minutes, so none of the other MMRNet alerts can fire. Check the scrape_configs in prometheus.yml (target mmrnet:8000 in the compose stack) and Prometheus's /targets page."
+
+  # ---------------------------------------------------------------- MMRNetImageMCLow
+  # 6 fused requests a minute. Box MC all in (0.25, 0.5] -> median 0.375; mask MC all in
+  # (0.75, 1] -> median 0.875. Only box fires.
+  - name: low box MC median fires, healthy mask MC does not
+    interval: 1m
+    input_series:
+      - series: 'mmrnet_image_mc_score_bucket{job="mmrnet", instance="mmrnet:8000", kind="box", le="0.25"}'
+        values: '0x30'
+      - series: 'mmrnet_image_mc_score_bucket{job="mmrnet", instance="mmrnet:8000", kind="box", le="0.5"}'
+        values: '0+6x30'
+      - series: 'mmrnet_image_mc_score_bucket{job="mmrnet", instance="mmrnet:8000", kind="box", le="0.75"}'
+        values: '0+6x30'
+      - series: 'mmrnet_image_mc_score_bucket{job="mmrnet", instance="mmrnet:8000", kind="box", le="1.0"}'
+        values: '0+6x30'
+      - series: 'mmrnet_image_mc_score_bucket{job="mmrnet", instance="mmrnet:8000", kind="box", le="+Inf"}'
+        values: '0+6x30'
+      - series: 'mmrnet_image_mc_score_count{job="mmrnet", instance="mmrnet:8000", kind="box"}'
+        values: '0+6x30'
+      - series: 'mmrnet_image_mc_score_bucket{job="mmrnet", instance="mmrnet:8000", kind="mask", le="0.25"}'
+        values: '0x30'
+      - series: 'mmrnet_image_mc_score_bucket{job="mmrnet", instance="mmrnet:8000", kind="mask", le="0.5"}'
+        values: '0x30'
+      - series: 'mmrnet_image_mc_score_bucket{job="mmrnet", instance="mmrnet:8000", kind="mask", le="0.75"}'
+        values: '0x30'
+      - series: 'mmrnet_image_mc_score_bucket{job="mmrnet", instance="mmrnet:8000", kind="mask", le="1.0"}'
+        values: '0+6x30'
+      - series: 'mmrnet_image_mc_score_bucket{job="mmrnet", instance="mmrnet:8000", kind="mask", le="+Inf"}'
+        values: '0+6x30'
+      - series: 'mmrnet_image_mc_score_count{job="mmrnet", instance="mmrnet:8000", kind="mask"}'
+        values: '0+6x30'
+    alert_rule_test:
+      - eval_time: 8m        # low, but not yet for 10 minutes
+        alertname: MMRNetImageMCLow
+        exp_alerts: []
+      - eval_time: 25m
+        alertname: MMRNetImageMCLow
+        exp_alerts:
+          - exp_labels:
+              severity: warning
+              job: mmrnet
+              kind: box
+            exp_annotations:
+              summary: "Median image MC (box) is 0.38, below 0.5"
+              description: "Over the last 10 minutes the median image-level multimodal consistency score for box predictions was 0.38 (threshold 0.5, at least 10 fused requests). The RGB and depth branches disagree about what is in the bin: typically one camera is degraded (dirty lens, exposure, depth holes, miscalibration) or the bin holds items the model has not learnt (new SKU, transparent or specular packaging). Open the reliability dashboard (GET /dashboard), look at recent requests' overlays and per-modality MC to see which sensor disagrees, and inspect that camera. If the items are new, collect scenes for retraining."
+    promql_expr_test:
+      - expr: mmrnet:image_mc_score:median10m
+        eval_time: 25m
+        exp_samples:
+          - labels: 'mmrnet:image_mc_score:median10m{job="mmrnet", kind="box"}'
+            value: 0.375
+          - labels: 'mmrnet:image_mc_score:median10m{job="mmrnet", kind="mask"}'
+            value: 0.875
+
+  - name: low MC on too few requests does not fire
+    interval: 1m
+    input_series:   # one fused request every 2 minutes: 5 per 10 minutes < 10
+      - series: 'mmrnet_image_mc_score_bucket{job="mmrnet", instance="mmrnet:8000", kind="box", le="0.25"}'
+        values: '0+0.5x30'
+      - series: 'mmrnet_image_mc_score_bucket{job="mmrnet", instance="mmrnet:8000", kind="box", le="+Inf"}'
+        values: '0+0.5x30'
+      - series: 'mmrnet_image_mc_score_count{job="mmrnet", instance="mmrnet:8000", kind="box"}'
+        values: '0+0.5x30'
+    alert_rule_test:
+      - eval_time: 25m
+        alertname: MMRNetImageMCLow
+        exp_alerts: []
+
+  # ---------------------------------------------------------------- MMRNetUnsafeObjectRateHigh
+  - name: 40% unsafe objects fires
+    interval: 1m
+    input_series:
+      - series: 'mmrnet_objects_total{job="mmrnet", instance="mmrnet:8000", mode="fused"}'
+        values: '0+10x30'
+      - series: 'mmrnet_unsafe_objects_total{job="mmrnet", instance="mmrnet:8000", reason="low_mc"}'
+        values: '0+3x30'
+      - series: 'mmrnet_unsafe_objects_total{job="mmrnet", instance="mmrnet:8000", reason="degraded_mode"}'
+        values: '0+1x30'
+    alert_rule_test:
+      - eval_time: 9m
+        alertname: MMRNetUnsafeObjectRateHigh
+        exp_alerts: []
+      - eval_time: 25m
+        alertname: MMRNetUnsafeObjectRateHigh
+        exp_alerts:
+          - exp_labels:
+              severity: warning
+              job: mmrnet
+            exp_annotations:
+              summary: "40% of detected objects are not safe to pick"
+              description: "Over the last 10 minutes 40% of detected objects were flagged pick_safe=false (threshold 30%, at least 20 objects). Picks are being skipped, so throughput drops. See which reasons dominate in Grafana (\"Unsafe objects by reason\", metric mmrnet_unsafe_objects_total by reason) or on the reliability dashboard: low MC points to a sensor or unfamiliar items, degraded mode points to a missing camera (see MMRNetModalityUnavailable)."
+
+  - name: 20% unsafe objects, or high rate on few objects, does not fire
+    interval: 1m
+    input_series:
+      - series: 'mmrnet_objects_total{job="mmrnet", instance="mmrnet:8000", mode="fused"}'
+        values: '0+10x30'
+      - series: 'mmrnet_unsafe_objects_total{job="mmrnet", instance="mmrnet:8000", reason="low_mc"}'
+        values: '0+2x30'
+      - series: 'mmrnet_objects_total{job="mmrnet", instance="mmrnet:8001", mode="fused"}'
+        values: '0+1x30'
+    alert_rule_test:
+      - eval_time: 25m
+        alertname: MMRNetUnsafeObjectRateHigh
+        exp_alerts: []
+    promql_expr_test:
+      - expr: round(mmrnet:unsafe_object_ratio:rate10m, 0.001)   # 2 / (10 + 1)
+        eval_time: 25m
+        exp_samples:
+          - labels: '{job="mmrnet"}'
+            value: 0.182
+
+  - name: all-unsafe objects on low volume does not fire
+    interval: 1m
+    input_series:   # 1 object a minute: 10 per 10 minutes < 20
+      - series: 'mmrnet_objects_total{job="mmrnet", instance="mmrnet:8000", mode="rgb_only"}'
+        values: '0+1x30'
+      - series: 'mmrnet_unsafe_objects_total{job="mmrnet", instance="mmrnet:8000", reason="degraded_mode"}'
+        values: '0+1x30'
+    alert_rule_test:
+      - eval_time: 25m
+        alertname: MMRNetUnsafeObjectRateHigh
+        exp_alerts: []
+
+  # ---------------------------------------------------------------- MMRNetModalityUnavailable
+  # One request every 15 s. From t=1m every request comes without usable depth.
+  - name: depth camera failing for over a minute fires
+    interval: 15s
+    input_series:
+      - series: 'mmrnet_segment_mode_total{job="mmrnet", instance="mmrnet:8000", mode="fused"}'
+        values: '0 1 2 3 4x20'
+      - series: 'mmrnet_segment_mode_total{job="mmrnet", instance="mmrnet:8000", mode="rgb_only"}'
+        values: '0 0 0 0 0+1x20'
+      - series: 'mmrnet_modality_unavailable_total{job="mmrnet", instance="mmrnet:8000", modality="depth", reason="invalid_depth"}'
+        values: '0 0 0 0 0+1x20'
+    alert_rule_test:
+      - eval_time: 1m45s      # depth gone for 45 s: pending
+        alertname: MMRNetModalityUnavailable
+        exp_alerts: []
+      - eval_time: 4m
+        alertname: MMRNetModalityUnavailable
+        exp_alerts:
+          - exp_labels:
+              severity: critical
+              job: mmrnet
+              modality: depth
+            exp_annotations:
+              summary: "The depth camera input has been unavailable for over 1 minute"
+              description: "For more than 1 minute most segmentation requests (100%) arrived without a usable depth image (missing, undecodable, or rejected by the sensor-health check). The service runs in degraded single-modality mode: there is no multimodal consistency check, so the degraded-mode policy decides pick safety. Find the reason in mmrnet_modality_unavailable_total by reason or the \"last failure\" field on the reliability dashboard, then check the depth camera, its cable and driver, and the client that uploads it."
+
+  - name: occasional modality failures do not fire
+    interval: 15s
+    input_series:   # 1 request in 4 lacks RGB: 25% < 50%
+      - series: 'mmrnet_segment_mode_total{job="mmrnet", instance="mmrnet:8000", mode="fused"}'
+        values: '0+3x40'
+      - series: 'mmrnet_segment_mode_total{job="mmrnet", instance="mmrnet:8000", mode="depth_only"}'
+        values: '0+1x40'
+      - series: 'mmrnet_modality_unavailable_total{job="mmrnet", instance="mmrnet:8000", modality="rgb", reason="decode_error"}'
+        values: '0+1x40'
+    alert_rule_test:
+      - eval_time: 8m
+        alertname: MMRNetModalityUnavailable
+        exp_alerts: []
+
+  # ---------------------------------------------------------------- MMRNetLatencyP95High
+  - name: slow segment endpoint fires
+    interval: 1m
+    input_series:   # every /v1/segment request takes 2.5-5 s
+      - series: 'mmrnet_request_duration_seconds_bucket{job="mmrnet", instance="mmrnet:8000", endpoint="/v1/segment", le="0.5"}'
+        values: '0x20'
+      - series: 'mmrnet_request_duration_seconds_bucket{job="mmrnet", instance="mmrnet:8000", endpoint="/v1/segment", le="1.0"}'
+        values: '0x20'
+      - series: 'mmrnet_request_duration_seconds_bucket{job="mmrnet", instance="mmrnet:8000", endpoint="/v1/segment", le="2.5"}'
+        values: '0x20'
+      - series: 'mmrnet_request_duration_seconds_bucket{job="mmrnet", instance="mmrnet:8000", endpoint="/v1/segment", le="5.0"}'
+        values: '0+10x20'
+      - series: 'mmrnet_request_duration_seconds_bucket{job="mmrnet", instance="mmrnet:8000", endpoint="/v1/segment", le="+Inf"}'
+        values: '0+10x20'
+    alert_rule_test:
+      - eval_time: 4m
+        alertname: MMRNetLatencyP95High
+        exp_alerts: []
+      - eval_time: 12m
+        alertname: MMRNetLatencyP95High
+        exp_alerts:
+          - exp_labels:
+              severity: warning
+              job: mmrnet
+              endpoint: /v1/segment
+            exp_annotations:
+              summary: "p95 latency of /v1/segment is 4.875s (SLO 0.5s)"
+              description: "The 95th percentile latency of /v1/segment has been 4.875s over the last 5 minutes, above the 0.5 s SLO, for 5 minutes. Check load (request rate and mmrnet_requests_in_flight in Grafana), which stage is slow (mmrnet_stage_duration_seconds by stage: inference usually dominates), and whether the host's CPU is shared with another job. Scale out replicas or reduce the upload resolution; if requests are also being rejected see MMRNetRequestsRejected."
+
+  - name: fast segment endpoint does not fire, slow non-segment endpoints are ignored
+    interval: 1m
+    input_series:
+      - series: 'mmrnet_request_duration_seconds_bucket{job="mmrnet", instance="mmrnet:8000", endpoint="/v1/segment", le="0.25"}'
+        values: '0x20'
+      - series: 'mmrnet_request_duration_seconds_bucket{job="mmrnet", instance="mmrnet:8000", endpoint="/v1/segment", le="0.5"}'
+        values: '0+10x20'
+      - series: 'mmrnet_request_duration_seconds_bucket{job="mmrnet", instance="mmrnet:8000", endpoint="/v1/segment", le="+Inf"}'
+        values: '0+10x20'
+      - series: 'mmrnet_request_duration_seconds_bucket{job="mmrnet", instance="mmrnet:8000", endpoint="/metrics", le="5.0"}'
+        values: '0x20'
+      - series: 'mmrnet_request_duration_seconds_bucket{job="mmrnet", instance="mmrnet:8000", endpoint="/metrics", le="+Inf"}'
+        values: '0+10x20'
+    alert_rule_test:
+      - eval_time: 15m
+        alertname: MMRNetLatencyP95High
+        exp_alerts: []
+    promql_expr_test:
+      - expr: round(mmrnet:request_duration_seconds:p95_5m{endpoint="/v1/segment"}, 0.001)
+        eval_time: 15m
+        exp_samples:
+          - labels: '{job="mmrnet", endpoint="/v1/segment"}'
+            value: 0.488
+
+  # ---------------------------------------------------------------- MMRNetRequestsRejected
+  - name: sustained queue-full rejections fire
+    interval: 1m
+    input_series:
+      - series: 'mmrnet_rejected_requests_total{job="mmrnet", instance="mmrnet:8000", reason="queue_full"}'
+        values: '0+6x20'
+    alert_rule_test:
+      - eval_time: 3m
+        alertname: MMRNetRequestsRejected
+        exp_alerts: []
+      - eval_time: 10m
+        alertname: MMRNetRequestsRejected
+        exp_alerts:
+          - exp_labels:
+              severity: warning
+              job: mmrnet
+              reason: queue_full
+            exp_annotations:
+              summary: "MMRNet is rejecting requests (queue_full)"
+              description: "For 5 minutes the service has been answering some requests with 503 + Retry-After (reason queue_full, 0.10 per second): its bounded inference queue is full, more requests arrive than it can process. Clients retry, so picks are delayed. Check the request rate and latency panels; add replicas or CPU, or lower the client request rate. A sudden rise in per-request latency (MMRNetLatencyP95High) is the usual cause."
+
+  - name: a single burst of rejections does not fire
+    interval: 1m
+    input_series:
+      - series: 'mmrnet_rejected_requests_total{job="mmrnet", instance="mmrnet:8000", reason="queue_full"}'
+        values: '0 0 0 3 3 3 3 3 3 3 3 3 3 3 3 3 3 3 3 3'
+    alert_rule_test:
+      - eval_time: 7m
+        alertname: MMRNetRequestsRejected
+        exp_alerts: []
+      - eval_time: 12m
+        alertname: MMRNetRequestsRejected
+        exp_alerts: []
+
+  # ---------------------------------------------------------------- MMRNetServerErrors
+  - name: internal errors on 9% of requests fire
+    interval: 1m
+    input_series:
+      - series: 'mmrnet_requests_total{job="mmrnet", instance="mmrnet:8000", endpoint="/v1/segment", code="200"}'
+        values: '0+60x20'
+      - series: 'mmrnet_requests_total{job="mmrnet", instance="mmrnet:8000", endpoint="/v1/segment", code="500"}'
+        values: '0+6x20'
+    alert_rule_test:
+      - eval_time: 12m
+        alertname: MMRNetServerErrors
+        exp_alerts:
+          - exp_labels:
+              severity: critical
+              job: mmrnet
+            exp_annotations:
+              summary: "9.091% of MMRNet requests fail with a server error"
+              description: "Over the last 5 minutes 9.091% of requests ended with a 5xx other than the overload 503 (threshold 5%). Bad input is answered with 4xx, so this is a bug or a broken model or runtime: read the service logs (`docker compose logs mmrnet`), check GET /v1/model and /readyz, and roll back to the last good image or model if it started after a deploy."
+
+  - name: overload 503s and client 4xx are not server errors
+    interval: 1m
+    input_series:
+      - series: 'mmrnet_requests_total{job="mmrnet", instance="mmrnet:8000", endpoint="/v1/segment", code="200"}'
+        values: '0+60x20'
+      - series: 'mmrnet_requests_total{job="mmrnet", instance="mmrnet:8000", endpoint="/v1/segment", code="503"}'
+        values: '0+30x20'
+      - series: 'mmrnet_requests_total{job="mmrnet", instance="mmrnet:8000", endpoint="/v1/segment", code="422"}'
+        values: '0+30x20'
+    alert_rule_test:
+      - eval_time: 12m
+        alertname: MMRNetServerErrors
+        exp_alerts: []
