@@ -98,6 +98,9 @@ def _init_worker(job: dict[str, Any], ignore_sigint: bool) -> None:
         signal.signal(signal.SIGINT, signal.SIG_IGN)
     from model_export.sim.scene import SceneSimulator
 
+    # One thread per worker: the workers are the parallelism, extra OpenCV threads only contend.
+    cv2.setNumThreads(1)
+
     _JOB.clear()
     _JOB.update(job)
     _SIM = SceneSimulator()
