@@ -1,0 +1,1 @@
+"""Model runtime for the service: onnxruntime only, never torch."""

@@ -1,0 +1,271 @@
+"""Decoding uploads into arrays, with the size checks done on the header before the full decode.
+
+RGB: PNG or JPEG, 8-bit, 3 channels (an alpha channel is dropped). Depth: 16-bit PNG in sensor
+units (millimetres by default), ``.npy`` float in metres, or a float TIFF in metres (16-bit
+TIFF is read like the PNG). Every failure raises a ``ServiceError`` that names the problem.
+"""
+
+from __future__ import annotations
+
+import io
+import struct
+
+import cv2
+import numpy as np
+
+from service.api.errors import (
+    BadInputError,
+    PayloadTooLargeError,
+    UnprocessableInputError,
+    UnsupportedMediaError,
+)
+
+PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
+JPEG_MAGIC = b"\xff\xd8\xff"
+NPY_MAGIC = b"\x93NUMPY"
+TIFF_MAGICS = (b"II*\x00", b"MM\x00*")
+
+
+def sniff(data: bytes) -> str | None:
+    """The format from the magic bytes: ``png``, ``jpeg``, ``npy``, ``tiff`` or None."""
+    if data.startswith(PNG_MAGIC):
+        return "png"
+    if data.startswith(JPEG_MAGIC):
+        return "jpeg"
+    if data.startswith(NPY_MAGIC):
+        return "npy"
+    if data[:4] in TIFF_MAGICS:
+        return "tiff"
+    return None
+
+
+def _png_header(data: bytes, part: str) -> tuple[int, int, int, int]:
+    """(width, height, bit depth, colour type) from the IHDR chunk."""
+    if len(data) < 33 or data[12:16] != b"IHDR":
+        raise BadInputError(f"{part}: truncated or malformed PNG header", code=f"{part}_corrupt")
+    width, height, bit_depth, colour = struct.unpack(">IIBB", data[16:26])
+    return width, height, bit_depth, colour
+
+
+def _jpeg_size(data: bytes, part: str) -> tuple[int, int]:
+    """(width, height) from the first SOF marker."""
+    i, n = 2, len(data)
+    while i + 9 < n:
+        if data[i] != 0xFF:
+            i += 1
+            continue
+        marker = data[i + 1]
+        if marker in (0xD8, 0x01) or 0xD0 <= marker <= 0xD7 or marker == 0xFF:
+            i += 1 if marker == 0xFF else 2
+            continue
+        (length,) = struct.unpack(">H", data[i + 2 : i + 4])
+        if 0xC0 <= marker <= 0xCF and marker not in (0xC4, 0xC8, 0xCC):
+            height, width = struct.unpack(">HH", data[i + 5 : i + 9])
+            return width, height
+        i += 2 + length
+    raise BadInputError(f"{part}: JPEG without a frame header (truncated?)", code=f"{part}_corrupt")
+
+
+def _tiff_size(data: bytes, part: str) -> tuple[int, int]:
+    """(width, height) from the first IFD of a classic TIFF."""
+    try:
+        bo = "<" if data[:2] == b"II" else ">"
+        (ifd,) = struct.unpack(bo + "I", data[4:8])
+        (count,) = struct.unpack(bo + "H", data[ifd : ifd + 2])
+        dims: dict[int, int] = {}
+        for k in range(count):
+            tag, typ, _, value = struct.unpack(
+                bo + "HHI4s", data[ifd + 2 + 12 * k : ifd + 14 + 12 * k]
+            )
+            if tag in (256, 257):
+                fmt = bo + ("H" if typ == 3 else "I")
+                dims[tag] = struct.unpack(fmt, value[: struct.calcsize(fmt)])[0]
+        return dims[256], dims[257]
+    except (struct.error, KeyError, IndexError) as exc:
+        raise BadInputError(
+            f"{part}: truncated or malformed TIFF header", code=f"{part}_corrupt"
+        ) from exc
+
+
+def _check_pixels(width: int, height: int, max_pixels: int, part: str) -> None:
+    if width <= 0 or height <= 0:
+        raise BadInputError(f"{part}: image has size {width}x{height}", code=f"{part}_corrupt")
+    if width * height > max_pixels:
+        raise PayloadTooLargeError(
+            f"{part}: {width}x{height} = {width * height} pixels exceeds the limit of {max_pixels}",
+            code="too_many_pixels",
+        )
+
+
+def _imdecode(data: bytes, part: str) -> np.ndarray:
+    img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED)
+    if img is None:
+        raise BadInputError(
+            f"{part}: image data cannot be decoded (truncated or corrupt)", code=f"{part}_corrupt"
+        )
+    return img
+
+
+def _check_complete_png(data: bytes, part: str) -> None:
+    # libpng through OpenCV may decode a truncated file into a partly grey image; refuse it.
+    if not data.rstrip(b"\x00").endswith(b"IEND\xaeB`\x82"):
+        raise BadInputError(f"{part}: PNG is truncated (no IEND chunk)", code=f"{part}_corrupt")
+
+
+def decode_rgb(data: bytes, max_pixels: int) -> np.ndarray:
+    """PNG/JPEG bytes -> uint8 [H, W, 3] RGB."""
+    fmt = sniff(data)
+    if fmt == "png":
+        width, height, bit_depth, colour = _png_header(data, "rgb")
+        _check_pixels(width, height, max_pixels, "rgb")
+        if bit_depth != 8:
+            raise UnprocessableInputError(
+                f"rgb: PNG has {bit_depth}-bit samples; 8-bit RGB is required",
+                code="rgb_wrong_bit_depth",
+            )
+        if colour not in (2, 3, 6):  # RGB, palette, RGBA
+            raise UnprocessableInputError(
+                "rgb: PNG is greyscale; a 3-channel RGB image is required",
+                code="rgb_wrong_channels",
+            )
+        _check_complete_png(data, "rgb")
+    elif fmt == "jpeg":
+        width, height = _jpeg_size(data, "rgb")
+        _check_pixels(width, height, max_pixels, "rgb")
+        if not data.rstrip(b"\x00").endswith(b"\xff\xd9"):
+            raise BadInputError("rgb: JPEG is truncated (no end marker)", code="rgb_corrupt")
+    else:
+        raise UnsupportedMediaError(
+            "rgb: not a PNG or JPEG image" + (f" (got {fmt})" if fmt else ""),
+            code="rgb_unsupported_format",
+        )
+    img = _imdecode(data, "rgb")
+    if img.dtype != np.uint8:
+        raise UnprocessableInputError(
+            f"rgb: decoded to {img.dtype}; 8-bit RGB is required", code="rgb_wrong_bit_depth"
+        )
+    if img.ndim != 3 or img.shape[2] not in (3, 4):
+        raise UnprocessableInputError(
+            "rgb: image is greyscale; a 3-channel RGB image is required", code="rgb_wrong_channels"
+        )
+    code = cv2.COLOR_BGRA2RGB if img.shape[2] == 4 else cv2.COLOR_BGR2RGB
+    return cv2.cvtColor(img, code)
+
+
+def _finite_metres(depth: np.ndarray, nonfinite_as_invalid: bool) -> np.ndarray:
+    finite = np.isfinite(depth)
+    if not nonfinite_as_invalid and not finite.all():
+        raise UnprocessableInputError(
+            f"depth: {int((~finite).sum())} NaN/inf values; mark invalid pixels with 0 "
+            "(or set MMRNET_DEPTH_NONFINITE_AS_INVALID=true)",
+            code="depth_not_finite",
+        )
+    with np.errstate(invalid="ignore"):
+        negative = depth < 0
+    if negative.any():
+        raise UnprocessableInputError(
+            f"depth: {int(negative.sum())} negative values; depth must be >= 0 (0 = invalid)",
+            code="depth_negative",
+        )
+    return depth
+
+
+def decode_depth(
+    data: bytes,
+    max_pixels: int,
+    scale_m: float | None,
+    png_scale_m: float,
+    nonfinite_as_invalid: bool,
+) -> np.ndarray:
+    """Depth bytes -> float32 [H, W] metres (0/NaN = invalid).
+
+    ``scale_m`` (metres per stored unit) overrides the default of the format: ``png_scale_m``
+    for 16-bit images, 1.0 for float data.
+    """
+    fmt = sniff(data)
+    if fmt == "png":
+        width, height, bit_depth, colour = _png_header(data, "depth")
+        _check_pixels(width, height, max_pixels, "depth")
+        if bit_depth != 16 or colour != 0:
+            raise UnprocessableInputError(
+                f"depth: PNG is {bit_depth}-bit colour type {colour}; a 16-bit single-channel "
+                "PNG is required",
+                code="depth_wrong_bit_depth",
+            )
+        _check_complete_png(data, "depth")
+        raw = _imdecode(data, "depth")
+    elif fmt == "tiff":
+        width, height = _tiff_size(data, "depth")
+        _check_pixels(width, height, max_pixels, "depth")
+        raw = _imdecode(data, "depth")
+    elif fmt == "npy":
+        raw = _load_npy(data, max_pixels)
+    else:
+        raise UnsupportedMediaError(
+            "depth: not a 16-bit PNG, .npy or TIFF file" + (f" (got {fmt})" if fmt else ""),
+            code="depth_unsupported_format",
+        )
+    if raw.ndim == 3 and raw.shape[2] == 1:
+        raw = raw[:, :, 0]
+    if raw.ndim != 2:
+        raise UnprocessableInputError(
+            f"depth: expected a single-channel [H, W] map, got shape {raw.shape}",
+            code="depth_wrong_channels",
+        )
+    if raw.dtype == np.uint16:
+        return raw.astype(np.float32) * np.float32(scale_m or png_scale_m)
+    if raw.dtype.kind == "f":
+        depth = raw.astype(np.float32) * np.float32(scale_m or 1.0)
+        return _finite_metres(depth, nonfinite_as_invalid)
+    raise UnprocessableInputError(
+        f"depth: samples are {raw.dtype}; expected uint16 (PNG/TIFF) or float (metres)",
+        code="depth_wrong_bit_depth",
+    )
+
+
+def _load_npy(data: bytes, max_pixels: int) -> np.ndarray:
+    buf = io.BytesIO(data)
+    try:
+        version = np.lib.format.read_magic(buf)
+        read = (
+            np.lib.format.read_array_header_1_0
+            if version == (1, 0)
+            else np.lib.format.read_array_header_2_0
+        )
+        shape, _, dtype = read(buf)
+    except (ValueError, SyntaxError, EOFError) as exc:
+        raise BadInputError(f"depth: malformed .npy header: {exc}", code="depth_corrupt") from exc
+    if dtype.hasobject:
+        raise UnprocessableInputError(
+            "depth: .npy holds Python objects", code="depth_wrong_bit_depth"
+        )
+    if len(shape) not in (2, 3):
+        raise UnprocessableInputError(
+            f"depth: .npy has shape {shape}; expected [H, W]", code="depth_wrong_channels"
+        )
+    _check_pixels(shape[1], shape[0], max_pixels, "depth")
+    buf.seek(0)
+    try:
+        return np.load(buf, allow_pickle=False)
+    except (ValueError, OSError, EOFError) as exc:
+        raise BadInputError(
+            f"depth: .npy data is truncated or corrupt: {exc}", code="depth_corrupt"
+        ) from exc
+
+
+def match_sizes(
+    rgb: np.ndarray | None, depth: np.ndarray | None, tolerance: float
+) -> tuple[np.ndarray | None, np.ndarray | None]:
+    """Register depth to the RGB frame: equal sizes pass; the same aspect ratio (within
+    ``tolerance``) resizes depth to the RGB size (nearest neighbour, so invalid pixels stay
+    invalid and no depth is blended across object edges); anything else is a 422."""
+    if rgb is None or depth is None or rgb.shape[:2] == depth.shape:
+        return rgb, depth
+    (hr, wr), (hd, wd) = rgb.shape[:2], depth.shape
+    if abs(hr * wd - hd * wr) > tolerance * hr * wd:
+        raise UnprocessableInputError(
+            f"rgb is {wr}x{hr} but depth is {wd}x{hd}: different aspect ratios cannot be "
+            "registered; upload depth at the RGB size or the same aspect ratio",
+            code="size_mismatch",
+        )
+    return rgb, cv2.resize(depth, (wr, hr), interpolation=cv2.INTER_NEAREST)

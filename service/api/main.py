@@ -1,0 +1,138 @@
+"""The FastAPI app: built by ``create_app``; the lifespan loads and warms the model once.
+
+A missing or corrupt model does not stop the process: it logs the reason loudly, ``/healthz``
+stays live and ``/readyz`` answers 503 for good, so an orchestrator never routes traffic to it.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+import re
+import time
+import uuid
+from collections.abc import AsyncIterator
+from contextlib import asynccontextmanager
+
+from fastapi import Depends, FastAPI
+from starlette.types import ASGIApp, Message, Receive, Scope, Send
+
+from service.api.deps import require_api_key
+from service.api.errors import install_error_handlers
+from service.api.limiter import Limiter
+from service.api.metrics import Metrics
+from service.api.routes import dashboard, health, metrics, model, requests, segment
+from service.api.state import AppState
+from service.api.window import RequestWindow
+from service.inference.session import ModelLoadError, OnnxModel
+from service.settings import Settings, get_settings
+
+log = logging.getLogger("mmrnet.api")
+_REQUEST_ID = re.compile(r"^[A-Za-z0-9._-]{1,64}$")
+
+
+def load_model(settings: Settings) -> OnnxModel:
+    """Load the ONNX model and warm it up (first runs allocate and pick kernels)."""
+    t0 = time.perf_counter()
+    m = OnnxModel(
+        settings.model_path,
+        intra_op_threads=settings.intra_op_threads,
+        inter_op_threads=settings.inter_op_threads,
+        providers=settings.providers,
+    )
+    try:
+        m.warmup(settings.warmup_runs)
+    except Exception as exc:  # a model that loads but cannot run is as bad as a missing one
+        raise ModelLoadError(f"model {settings.model_path} failed its warm-up run: {exc}") from exc
+    log.info(
+        "model %s %s (%s) loaded from %s and warmed in %.2f s; input %dx%d; %d intra-op threads",
+        m.info.name,
+        m.info.version,
+        m.info.variant,
+        m.info.path,
+        time.perf_counter() - t0,
+        m.info.input_width,
+        m.info.input_height,
+        settings.intra_op_threads,
+    )
+    return m
+
+
+@asynccontextmanager
+async def lifespan(app: FastAPI) -> AsyncIterator[None]:
+    state: AppState = app.state.mmrnet
+    try:
+        state.model = await asyncio.to_thread(load_model, state.settings)
+        info = state.model.info
+        state.metrics.model_info.labels(info.name, info.version, info.variant).set(1)
+        state.ready = True
+    except ModelLoadError as exc:
+        state.load_error = str(exc)
+        log.error("MODEL NOT LOADED, service will never be ready: %s", exc)
+    try:
+        yield
+    finally:
+        state.ready = False
+        # uvicorn has already drained in-flight requests; this joins the inference threads.
+        await asyncio.to_thread(state.limiter.shutdown)
+
+
+class ObservabilityMiddleware:
+    """Request id, in-flight gauge, request counter and latency per route template."""
+
+    def __init__(self, app: ASGIApp, metrics: Metrics) -> None:
+        self.app = app
+        self.metrics = metrics
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        if scope["type"] != "http":
+            await self.app(scope, receive, send)
+            return
+        given = dict(scope.get("headers", ())).get(b"x-request-id", b"").decode("latin-1")
+        rid = given if _REQUEST_ID.match(given) else uuid.uuid4().hex
+        scope.setdefault("state", {})["request_id"] = rid
+        status = 500
+
+        async def send_with_id(message: Message) -> None:
+            nonlocal status
+            if message["type"] == "http.response.start":
+                status = message["status"]
+                message.setdefault("headers", [])
+                message["headers"] = [*message["headers"], (b"x-request-id", rid.encode())]
+            await send(message)
+
+        t0 = time.perf_counter()
+        self.metrics.in_flight.inc()
+        try:
+            await self.app(scope, receive, send_with_id)
+        finally:
+            self.metrics.in_flight.dec()
+            route = scope.get("route")
+            endpoint = getattr(route, "path", None) or "unmatched"
+            self.metrics.requests.labels(endpoint, str(status)).inc()
+            self.metrics.request_duration.labels(endpoint).observe(time.perf_counter() - t0)
+
+
+def create_app(settings: Settings | None = None) -> FastAPI:
+    """Build the app (uvicorn: ``service.api.main:create_app`` with ``--factory``)."""
+    settings = settings or get_settings()
+    metrics_ = Metrics(settings.latency_slo_s)
+    app = FastAPI(
+        title="MMRNet",
+        summary="RGB-D instance segmentation with multimodal consistency scores",
+        version="1",
+        lifespan=lifespan,
+    )
+    app.state.mmrnet = AppState(
+        settings=settings,
+        metrics=metrics_,
+        limiter=Limiter(settings.max_concurrency, settings.max_queue, settings.retry_after_s),
+        window=RequestWindow(settings.request_window),
+    )
+    install_error_handlers(app)
+    app.include_router(health.router)
+    protected = [Depends(require_api_key)]
+    for r in (segment.router, model.router, requests.router, metrics.router, dashboard.router):
+        app.include_router(r, dependencies=protected)
+    app.add_middleware(ObservabilityMiddleware, metrics=metrics_)
+    return app

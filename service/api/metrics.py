@@ -1,0 +1,136 @@
+"""Prometheus metrics (names in docs/contracts.md section 4).
+
+Run one uvicorn worker per container and scale with replicas (the default). With
+``--workers N > 1`` the service switches prometheus-client to multiprocess mode
+(``PROMETHEUS_MULTIPROC_DIR``), so ``/metrics`` aggregates every worker.
+"""
+
+from __future__ import annotations
+
+import os
+
+from prometheus_client import (
+    CONTENT_TYPE_LATEST,
+    CollectorRegistry,
+    Counter,
+    Gauge,
+    Histogram,
+    generate_latest,
+)
+
+LATENCY_BUCKETS = (0.005, 0.01, 0.025, 0.05, 0.1, 0.15, 0.2, 0.3, 0.5, 0.75, 1.0, 2.0, 5.0, 10.0)
+MC_BUCKETS = (0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9, 0.95, 1.0)
+
+
+def latency_buckets(slo_s: float) -> tuple[float, ...]:
+    """Default buckets plus an edge exactly at the SLO, so "under the SLO" is exact."""
+    return tuple(sorted({*LATENCY_BUCKETS, float(slo_s)}))
+
+
+class Metrics:
+    """Every metric of the service, on its own registry (tests build several apps)."""
+
+    def __init__(self, latency_slo_s: float) -> None:
+        self.multiprocess = bool(os.environ.get("PROMETHEUS_MULTIPROC_DIR"))
+        # Multiprocess mode: values live in mmap files; the registry is built at scrape time.
+        reg = None if self.multiprocess else CollectorRegistry()
+        self.registry = reg
+        buckets = latency_buckets(latency_slo_s)
+        p = "mmrnet_"
+        self.requests = Counter(p + "requests", "HTTP requests", ["endpoint", "code"], registry=reg)
+        self.request_duration = Histogram(
+            p + "request_duration_seconds",
+            "Request latency",
+            ["endpoint"],
+            buckets=buckets,
+            registry=reg,
+        )
+        self.stage_duration = Histogram(
+            p + "stage_duration_seconds",
+            "Latency per pipeline stage",
+            ["stage"],
+            buckets=buckets,
+            registry=reg,
+        )
+        self.object_mc = Histogram(
+            p + "object_mc_score",
+            "Per-object MC score",
+            ["kind"],
+            buckets=MC_BUCKETS,
+            registry=reg,
+        )
+        self.image_mc = Histogram(
+            p + "image_mc_score",
+            "Image-level MC score",
+            ["kind"],
+            buckets=MC_BUCKETS,
+            registry=reg,
+        )
+        self.segment_mode = Counter(
+            p + "segment_mode", "Segment requests by mode", ["mode"], registry=reg
+        )
+        self.objects = Counter(p + "objects", "Objects returned", ["mode"], registry=reg)
+        self.unsafe_objects = Counter(
+            p + "unsafe_objects",
+            "Objects not pick-safe, by primary reason",
+            ["reason"],
+            registry=reg,
+        )
+        self.modality_unavailable = Counter(
+            p + "modality_unavailable",
+            "Modalities missing or failing health checks",
+            ["modality", "reason"],
+            registry=reg,
+        )
+        self.in_flight = Gauge(
+            p + "requests_in_flight",
+            "Requests being served",
+            registry=reg,
+            multiprocess_mode="livesum",
+        )
+        self.rejected = Counter(
+            p + "rejected_requests",
+            "Requests refused by the bounded queue",
+            ["reason"],
+            registry=reg,
+        )
+        self.model_info = Gauge(
+            p + "model_info",
+            "The loaded model (value 1)",
+            ["name", "version", "variant"],
+            registry=reg,
+            multiprocess_mode="liveall",
+        )
+
+    def render(self) -> tuple[bytes, str]:
+        """The exposition text and its content type."""
+        if self.multiprocess:
+            from prometheus_client import multiprocess
+
+            reg = CollectorRegistry()
+            multiprocess.MultiProcessCollector(reg)
+            return generate_latest(reg), CONTENT_TYPE_LATEST
+        return generate_latest(self.registry), CONTENT_TYPE_LATEST
+
+    def observe_segment(self, result) -> None:
+        """Record one completed segment request."""
+        from service.api.pipeline import REASON_ORDER
+
+        for stage, seconds in result.timings.items():
+            self.stage_duration.labels(stage).observe(seconds)
+        self.segment_mode.labels(result.mode).inc()
+        self.objects.labels(result.mode).inc(len(result.objects))
+        for modality, h in result.health.items():
+            if not h.ok:
+                self.modality_unavailable.labels(modality, h.reason).inc()
+        for obj in result.objects:
+            if obj.reasons:
+                primary = min(obj.reasons, key=lambda r: REASON_ORDER.index(r))
+                self.unsafe_objects.labels(primary).inc()
+            if obj.mc is not None:
+                self.object_mc.labels("box").observe(obj.mc["box"])
+                self.object_mc.labels("mask").observe(obj.mc["mask"])
+        image = result.image_mc()
+        if image is not None:
+            self.image_mc.labels("box").observe(image["box"])
+            self.image_mc.labels("mask").observe(image["mask"])

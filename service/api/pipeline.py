@@ -1,0 +1,326 @@
+"""The segment pipeline: upload bytes in, scored objects out. Pure computation, no HTTP.
+
+Runs in the inference thread pool. Preprocessing happens at the model's input size (depth
+inpainting is ~4x cheaper at 240x320 than at 480x640); results are mapped back to the upload
+size once, by pasting the box-frame masks directly at the upload resolution.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Iterator
+from contextlib import contextmanager
+from dataclasses import dataclass, field
+from typing import Literal
+
+import cv2
+import numpy as np
+
+from service.api.decode import decode_depth, decode_rgb, match_sizes
+from service.api.errors import UnprocessableInputError
+from service.inference.session import ModelInfo, ModelOutput, OnnxModel, PassOutput
+from service.perception.consistency import MCScores, mc_scores
+from service.perception.masks import encode_rle, paste_masks
+from service.perception.preprocess import (
+    DepthRange,
+    DepthUnusableError,
+    normalize_rgb,
+    preprocess_depth,
+)
+from service.perception.sensor_health import Health, HealthThresholds, check_depth, check_rgb
+from service.settings import Settings
+
+Mode = Literal["fused", "rgb_only", "depth_only"]
+MODALITIES = ("rgb", "depth")
+# Order of severity: the first reason of an object is its primary reason (metrics label).
+REASON_ORDER = (
+    "degraded_mode",
+    "degraded_low_score",
+    "mc_mask_below_threshold",
+    "mc_box_below_threshold",
+)
+
+
+@dataclass(frozen=True)
+class SegmentParams:
+    """Per-request knobs, already validated (form fields over settings defaults)."""
+
+    score_threshold: float
+    mc_mask_threshold: float
+    mc_box_threshold: float
+    depth_scale: float | None
+    include_unimodal: bool
+
+
+@dataclass(frozen=True)
+class Detections:
+    """One pass at upload resolution, above the score threshold."""
+
+    boxes: np.ndarray  # float32 [N, 4] xyxy upload pixels
+    scores: np.ndarray  # float32 [N]
+    rles: list[dict]  # COCO compressed RLE, counts as str
+    areas: np.ndarray  # int64 [N] mask pixels
+
+    def __len__(self) -> int:
+        return len(self.scores)
+
+
+@dataclass
+class ObjectResult:
+    id: int
+    score: float
+    box: list[float]
+    area: int
+    rle: dict
+    mc: dict | None
+    pick_safe: bool
+    reasons: list[str]
+
+
+@dataclass
+class SegmentResult:
+    request_id: str
+    model: ModelInfo
+    mode: Mode
+    width: int
+    height: int
+    health: dict[str, Health]
+    params: SegmentParams
+    degraded_policy: str
+    objects: list[ObjectResult]
+    unimodal: dict[str, Detections]  # filled in fused mode
+    mc: MCScores | None
+    gate_weights: np.ndarray | None
+    background: np.ndarray  # uint8 [h, w, 3] RGB at model size, for the overlay
+    timings: dict[str, float] = field(default_factory=dict)  # seconds per stage
+
+    @property
+    def n_unsafe(self) -> int:
+        return sum(not o.pick_safe for o in self.objects)
+
+    def image_mc(self, detail: bool = False) -> dict | None:
+        if self.mc is None or self.mc.box.image_mc is None:
+            return None
+        out: dict = {"box": self.mc.box.image_mc, "mask": self.mc.mask.image_mc}
+        if detail:
+            out["box_per_modality"] = self.mc.box.modality_mc
+            out["mask_per_modality"] = self.mc.mask.modality_mc
+        return out
+
+
+class StageTimer:
+    """Collects wall time per named stage (seconds)."""
+
+    def __init__(self) -> None:
+        self.times: dict[str, float] = {}
+
+    @contextmanager
+    def __call__(self, stage: str) -> Iterator[None]:
+        t0 = time.perf_counter()
+        try:
+            yield
+        finally:
+            self.times[stage] = self.times.get(stage, 0.0) + time.perf_counter() - t0
+
+
+def health_thresholds(s: Settings) -> HealthThresholds:
+    return HealthThresholds(
+        rgb_dark_level=s.rgb_dark_level,
+        rgb_black_fraction=s.rgb_black_fraction,
+        rgb_bright_level=s.rgb_bright_level,
+        rgb_saturated_fraction=s.rgb_saturated_fraction,
+        rgb_constant_std=s.rgb_constant_std,
+        depth_max_invalid_fraction=s.depth_max_invalid_fraction,
+        depth_constant_range_m=s.depth_constant_range_m,
+    )
+
+
+def _resize(img: np.ndarray, width: int, height: int, nearest: bool = False) -> np.ndarray:
+    if img.shape[1] == width and img.shape[0] == height:
+        return img
+    shrink = img.shape[1] > width
+    interp = cv2.INTER_NEAREST if nearest else (cv2.INTER_AREA if shrink else cv2.INTER_LINEAR)
+    return cv2.resize(img, (width, height), interpolation=interp)
+
+
+def _depth_background(depth_m: np.ndarray) -> np.ndarray:
+    """A grey depth picture for the overlay when there is no RGB frame."""
+    valid = np.isfinite(depth_m) & (depth_m > 0)
+    out = np.zeros(depth_m.shape, np.uint8)
+    if valid.any():
+        near, far = float(depth_m[valid].min()), float(depth_m[valid].max())
+        out[valid] = (255 * (far - depth_m[valid]) / max(far - near, 1e-6)).astype(np.uint8)
+    return np.repeat(out[:, :, None], 3, axis=2)
+
+
+def to_upload(
+    p: PassOutput, threshold: float, scale: tuple[float, float], width: int, height: int
+) -> Detections:
+    """Keep detections above ``threshold``; boxes and masks mapped to the upload size once."""
+    keep = p.scores >= threshold
+    sy, sx = scale
+    raw_boxes = p.boxes[keep]
+    boxes = (raw_boxes * np.array([sx, sy, sx, sy], np.float32)).astype(np.float32)
+    np.clip(boxes[:, 0::2], 0, width, out=boxes[:, 0::2])
+    np.clip(boxes[:, 1::2], 0, height, out=boxes[:, 1::2])
+    masks = paste_masks(raw_boxes, p.masks[keep], height, width, scale=scale)
+    rles = encode_rle(masks)
+    areas = masks.sum(axis=(1, 2), dtype=np.int64) if len(masks) else np.zeros(0, np.int64)
+    return Detections(boxes, p.scores[keep].astype(np.float32), rles, areas)
+
+
+def _mc_field(mc: MCScores, k: int) -> dict:
+    return {
+        "box": float(mc.box.object_mc[k]),
+        "mask": float(mc.mask.object_mc[k]),
+        "box_per_modality": {m: float(a[k]) for m, a in mc.box.per_modality.items()},
+        "mask_per_modality": {m: float(a[k]) for m, a in mc.mask.per_modality.items()},
+    }
+
+
+def decide_safety(
+    mode: Mode, score: float, mc: dict | None, params: SegmentParams, settings: Settings
+) -> list[str]:
+    """Reasons an object is not pick-safe (empty: safe)."""
+    if mode != "fused" or mc is None:
+        if settings.degraded_policy == "score":
+            return [] if score >= settings.degraded_score_threshold else ["degraded_low_score"]
+        return ["degraded_mode"]
+    reasons = []
+    if mc["mask"] < params.mc_mask_threshold:
+        reasons.append("mc_mask_below_threshold")
+    if mc["box"] < params.mc_box_threshold:
+        reasons.append("mc_box_below_threshold")
+    return reasons
+
+
+def run_segment(
+    model: OnnxModel,
+    settings: Settings,
+    params: SegmentParams,
+    rgb_bytes: bytes | None,
+    depth_bytes: bytes | None,
+    request_id: str,
+) -> SegmentResult:
+    """Decode, check sensors, run the model's three passes, score MC and decide pick safety."""
+    t = StageTimer()
+    info = model.info
+    h_in, w_in = info.input_height, info.input_width
+    depth_range = DepthRange(settings.depth_min_m, settings.depth_max_m)
+
+    with t("decode"):
+        rgb = decode_rgb(rgb_bytes, settings.max_pixels) if rgb_bytes is not None else None
+        depth = (
+            decode_depth(
+                depth_bytes,
+                settings.max_pixels,
+                params.depth_scale,
+                settings.depth_png_scale_m,
+                settings.depth_nonfinite_as_invalid,
+            )
+            if depth_bytes is not None
+            else None
+        )
+        rgb, depth = match_sizes(rgb, depth, settings.aspect_tolerance)
+    ref = rgb if rgb is not None else depth
+    assert ref is not None  # the form parser refuses a request with neither part
+    height, width = ref.shape[:2]
+
+    with t("health"):
+        thresholds = health_thresholds(settings)
+        health = {
+            "rgb": check_rgb(rgb, thresholds) if rgb is not None else Health.missing("rgb"),
+            "depth": (
+                check_depth(depth, depth_range, thresholds)
+                if depth is not None
+                else Health.missing("depth")
+            ),
+        }
+
+    with t("preprocess"):
+        rgb_small = _resize(rgb, w_in, h_in) if rgb is not None else None
+        rgb_in = normalize_rgb(rgb_small) if rgb_small is not None and health["rgb"].ok else None
+        depth_in = None
+        depth_small = _resize(depth, w_in, h_in, nearest=True) if depth is not None else None
+        if depth_small is not None and health["depth"].ok:
+            try:
+                depth_in = preprocess_depth(
+                    depth_small, depth_range, settings.depth_max_invalid_fraction
+                ).normalized
+            except DepthUnusableError as exc:
+                health["depth"] = Health("depth", "failed", "depth_unusable", str(exc))
+        background = (
+            rgb_small if rgb_small is not None else _depth_background(depth_small)  # type: ignore[arg-type]
+        )
+
+    if rgb_in is None and depth_in is None:
+        reasons = "; ".join(
+            f"{m}: {h.reason}" + (f" ({h.detail})" if h.detail and h.status == "failed" else "")
+            for m, h in health.items()
+        )
+        error = UnprocessableInputError(f"no usable modality: {reasons}", code="no_usable_modality")
+        error.health = health  # type: ignore[attr-defined]  # for the modality metrics
+        raise error
+    mode: Mode = (
+        "fused"
+        if rgb_in is not None and depth_in is not None
+        else "rgb_only"
+        if rgb_in is not None
+        else "depth_only"
+    )
+
+    with t("inference"):
+        out: ModelOutput = model.run(
+            rgb_in, depth_in, (float(rgb_in is not None), float(depth_in is not None))
+        )
+
+    with t("postprocess"):
+        scale = (height / h_in, width / w_in)
+        thr = params.score_threshold
+        fused = to_upload(out.passes["fused"], thr, scale, width, height)
+        unimodal = (
+            {m: to_upload(out.passes[m], thr, scale, width, height) for m in MODALITIES}
+            if mode == "fused"
+            else {}
+        )
+
+    with t("consistency"):
+        mc = (
+            mc_scores(fused.boxes, fused.rles, {m: (d.boxes, d.rles) for m, d in unimodal.items()})
+            if mode == "fused"
+            else None
+        )
+        objects = []
+        for k in range(len(fused)):
+            mc_k = _mc_field(mc, k) if mc is not None else None
+            score = float(fused.scores[k])
+            reasons = decide_safety(mode, score, mc_k, params, settings)
+            objects.append(
+                ObjectResult(
+                    id=k,
+                    score=score,
+                    box=[round(float(v), 2) for v in fused.boxes[k]],
+                    area=int(fused.areas[k]),
+                    rle=fused.rles[k],
+                    mc=mc_k,
+                    pick_safe=not reasons,
+                    reasons=reasons,
+                )
+            )
+
+    return SegmentResult(
+        request_id=request_id,
+        model=info,
+        mode=mode,
+        width=width,
+        height=height,
+        health=health,
+        params=params,
+        degraded_policy=settings.degraded_policy,
+        objects=objects,
+        unimodal=unimodal,
+        mc=mc,
+        gate_weights=out.gate_weights,
+        background=background,
+        timings=t.times,
+    )

@@ -1,0 +1,22 @@
+"""Liveness and readiness (never behind the API key: orchestrators probe them)."""
+
+from __future__ import annotations
+
+from fastapi import APIRouter
+
+from service.api.deps import StateDep, require_model
+
+router = APIRouter(tags=["health"])
+
+
+@router.get("/healthz")
+async def healthz() -> dict[str, str]:
+    """The process is alive and answering."""
+    return {"status": "ok"}
+
+
+@router.get("/readyz")
+async def readyz(state: StateDep) -> dict[str, str]:
+    """Ready when the model is loaded and warmed; 503 ``model_not_ready`` otherwise."""
+    model = require_model(state)
+    return {"status": "ready", "model": model.info.name, "version": model.info.version}

@@ -1,0 +1,148 @@
+"""onnxruntime wrapper that follows the ONNX contract (docs/contracts.md, section 3).
+
+One ``run`` call feeds ``rgb``, ``depth`` and ``presence`` and returns the fused, RGB-only and
+depth-only passes together (the model shares the backbone computation between them).
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+log = logging.getLogger("mmrnet.inference")
+
+PASSES = ("fused", "rgb", "depth")
+INPUT_NAMES = ("rgb", "depth", "presence")
+OUTPUT_NAMES = tuple(f"{p}_{k}" for p in PASSES for k in ("boxes", "scores", "masks"))
+
+
+class ModelLoadError(RuntimeError):
+    """The model file is missing, unreadable, or does not follow the contract."""
+
+
+@dataclass(frozen=True)
+class ModelInfo:
+    """What the model says about itself (ONNX ``metadata_props``) plus its I/O signature."""
+
+    path: str
+    name: str
+    version: str
+    variant: str
+    input_height: int
+    input_width: int
+    mask_size: int
+    score_threshold: float
+    inputs: dict[str, list[Any]] = field(default_factory=dict)
+    outputs: dict[str, list[Any]] = field(default_factory=dict)
+
+
+@dataclass(frozen=True)
+class PassOutput:
+    """One pass in model-input pixels: boxes [N, 4] xyxy, scores [N], masks [N, M, M]."""
+
+    boxes: np.ndarray
+    scores: np.ndarray
+    masks: np.ndarray
+
+
+@dataclass(frozen=True)
+class ModelOutput:
+    passes: dict[str, PassOutput]  # "fused", "rgb", "depth"
+    gate_weights: np.ndarray | None  # float32 [2, h, w], fused pass
+
+
+class OnnxModel:
+    """A loaded MMRNet ONNX model; ``run`` is safe to call from one thread at a time per slot."""
+
+    def __init__(
+        self,
+        path: str | Path,
+        intra_op_threads: int,
+        inter_op_threads: int = 1,
+        providers: list[str] | None = None,
+    ) -> None:
+        import onnxruntime as ort
+
+        path = Path(path)
+        if not path.is_file():
+            raise ModelLoadError(f"model file not found: {path}")
+        opts = ort.SessionOptions()
+        opts.intra_op_num_threads = intra_op_threads
+        opts.inter_op_num_threads = inter_op_threads
+        opts.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
+        opts.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+        try:
+            self.session = ort.InferenceSession(
+                str(path), sess_options=opts, providers=providers or ["CPUExecutionProvider"]
+            )
+        except Exception as exc:  # onnxruntime raises several types for a bad file
+            raise ModelLoadError(f"cannot load ONNX model {path}: {exc}") from exc
+        self.info = self._read_info(path)
+        self._has_gates = "gate_weights" in self.info.outputs
+        self._output_names = list(OUTPUT_NAMES) + (["gate_weights"] if self._has_gates else [])
+
+    def _read_info(self, path: Path) -> ModelInfo:
+        inputs = {i.name: list(i.shape) for i in self.session.get_inputs()}
+        outputs = {o.name: list(o.shape) for o in self.session.get_outputs()}
+        missing = [n for n in INPUT_NAMES if n not in inputs]
+        missing += [n for n in OUTPUT_NAMES if n not in outputs]
+        if missing:
+            raise ModelLoadError(f"{path} does not follow the ONNX contract; missing {missing}")
+        meta = self.session.get_modelmeta().custom_metadata_map
+        rgb_shape = inputs["rgb"]
+
+        def _int(key: str, fallback: Any) -> int:
+            value = meta.get(key, fallback)
+            try:
+                return int(value)
+            except (TypeError, ValueError) as exc:
+                raise ModelLoadError(f"{path}: metadata {key}={value!r} is not an integer") from exc
+
+        return ModelInfo(
+            path=str(path),
+            name=meta.get("name", path.stem),
+            version=meta.get("version", "unknown"),
+            variant=meta.get("variant", "unknown"),
+            input_height=_int("input_height", rgb_shape[2]),
+            input_width=_int("input_width", rgb_shape[3]),
+            mask_size=_int("mask_size", 28),
+            score_threshold=float(meta.get("score_threshold", 0.5)),
+            inputs=inputs,
+            outputs=outputs,
+        )
+
+    def run(
+        self, rgb: np.ndarray | None, depth: np.ndarray | None, presence: tuple[float, float]
+    ) -> ModelOutput:
+        """rgb float32 [3, H, W] and depth float32 [H, W] at the model size; None = absent."""
+        h, w = self.info.input_height, self.info.input_width
+        feeds = {
+            "rgb": (rgb if rgb is not None else np.zeros((3, h, w), np.float32))[None],
+            "depth": (depth if depth is not None else np.zeros((h, w), np.float32))[None, None],
+            "presence": np.asarray(presence, dtype=np.float32),
+        }
+        values = dict(
+            zip(self._output_names, self.session.run(self._output_names, feeds), strict=True)
+        )
+        passes = {
+            p: PassOutput(
+                boxes=values[f"{p}_boxes"].reshape(-1, 4),
+                scores=values[f"{p}_scores"].reshape(-1),
+                masks=values[f"{p}_masks"].reshape(-1, self.info.mask_size, self.info.mask_size),
+            )
+            for p in PASSES
+        }
+        return ModelOutput(passes, values.get("gate_weights"))
+
+    def warmup(self, runs: int) -> None:
+        """Run the model on synthetic input so the first request does not pay for allocation."""
+        h, w = self.info.input_height, self.info.input_width
+        rng = np.random.default_rng(0)
+        rgb = rng.standard_normal((3, h, w), dtype=np.float32)
+        depth = rng.random((h, w), dtype=np.float32)
+        for _ in range(runs):
+            self.run(rgb, depth, (1.0, 1.0))

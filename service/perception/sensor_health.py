@@ -1,0 +1,102 @@
+"""Sensor health: is an uploaded RGB frame or depth map usable as a modality at all?
+
+A failed check makes the modality absent for the model (presence 0) and is reported with a
+stable reason code plus a human-readable detail. Checks run on a strided subsample: the faults
+they look for (a dead, blinded or frozen camera; a depth sensor returning nothing) cover the
+whole frame, so a few tens of thousands of pixels decide it as well as all of them.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Literal
+
+import numpy as np
+
+from service.perception.preprocess import DepthRange, invalid_depth_mask
+
+Status = Literal["ok", "missing", "failed"]
+_SAMPLE_PIXELS = 65_536
+_DEFAULT_RANGE = DepthRange()
+
+
+@dataclass(frozen=True)
+class HealthThresholds:
+    """Limits of the checks; the service builds these from its settings."""
+
+    rgb_dark_level: int = 16
+    rgb_black_fraction: float = 0.98
+    rgb_bright_level: int = 250
+    rgb_saturated_fraction: float = 0.9
+    rgb_constant_std: float = 2.0
+    depth_max_invalid_fraction: float = 0.9
+    depth_constant_range_m: float = 1e-4
+
+
+@dataclass(frozen=True)
+class Health:
+    """Verdict on one modality. ``reason`` is None when ``status`` is ``ok``."""
+
+    modality: str
+    status: Status
+    reason: str | None = None
+    detail: str | None = None
+
+    @property
+    def ok(self) -> bool:
+        return self.status == "ok"
+
+    @classmethod
+    def missing(cls, modality: str) -> Health:
+        return cls(modality, "missing", "missing", f"no {modality} image was uploaded")
+
+
+def _subsample(a: np.ndarray) -> np.ndarray:
+    h, w = a.shape[:2]
+    step = max(1, int(np.sqrt(h * w / _SAMPLE_PIXELS)))
+    return a[::step, ::step]
+
+
+def check_rgb(rgb: np.ndarray, t: HealthThresholds = HealthThresholds()) -> Health:
+    """uint8 [H, W, 3] -> ok, or failed with ``rgb_black``, ``rgb_saturated``, ``rgb_constant``."""
+    s = _subsample(rgb)
+    dark = float((s.max(axis=2) <= t.rgb_dark_level).mean())
+    if dark >= t.rgb_black_fraction:
+        return Health("rgb", "failed", "rgb_black", f"{dark:.1%} of pixels are black")
+    bright = float((s.min(axis=2) >= t.rgb_bright_level).mean())
+    if bright >= t.rgb_saturated_fraction:
+        return Health("rgb", "failed", "rgb_saturated", f"{bright:.1%} of pixels are saturated")
+    std = float(s.astype(np.float32).std(axis=(0, 1)).max())
+    if std < t.rgb_constant_std:
+        return Health("rgb", "failed", "rgb_constant", f"frame is constant (channel std {std:.2f})")
+    return Health("rgb", "ok")
+
+
+def check_depth(
+    depth_m: np.ndarray,
+    depth_range: DepthRange = _DEFAULT_RANGE,
+    t: HealthThresholds = HealthThresholds(),
+) -> Health:
+    """float [H, W] metres -> ok, or ``depth_empty``, ``depth_mostly_invalid``, ``depth_constant``.
+
+    Invalid pixels are 0, NaN, inf or outside ``depth_range`` (as in preprocessing).
+    """
+    s = _subsample(depth_m)
+    invalid = invalid_depth_mask(s, depth_range)
+    frac = float(invalid.mean())
+    if frac >= 1.0:
+        return Health("depth", "failed", "depth_empty", "no valid depth pixel")
+    if frac > t.depth_max_invalid_fraction:
+        return Health(
+            "depth",
+            "failed",
+            "depth_mostly_invalid",
+            f"{frac:.1%} of depth pixels invalid (limit {t.depth_max_invalid_fraction:.0%})",
+        )
+    valid = s[~invalid]
+    spread = float(valid.max() - valid.min())
+    if spread <= t.depth_constant_range_m:
+        return Health(
+            "depth", "failed", "depth_constant", f"depth is constant (range {spread * 1000:.2f} mm)"
+        )
+    return Health("depth", "ok")

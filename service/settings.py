@@ -1,0 +1,88 @@
+"""Service settings: one pydantic-settings class, every field overridable as ``MMRNET_<FIELD>``."""
+
+from __future__ import annotations
+
+from functools import lru_cache
+from pathlib import Path
+from typing import Literal
+
+from pydantic import Field, SecretStr, model_validator
+from pydantic_settings import BaseSettings, SettingsConfigDict
+
+REPO_ROOT = Path(__file__).resolve().parent.parent
+DEFAULT_MODEL_PATH = REPO_ROOT / "models" / "mmrnet_default.onnx"
+
+
+class Settings(BaseSettings):
+    """Configuration of the inference service (env prefix ``MMRNET_``, e.g. ``MMRNET_PORT``)."""
+
+    model_config = SettingsConfigDict(env_prefix="MMRNET_", extra="ignore", frozen=True)
+
+    # --- model and runtime -------------------------------------------------------------
+    model_path: Path = DEFAULT_MODEL_PATH
+    # Set explicitly: onnxruntime's default (all cores) oversubscribes a shared host.
+    intra_op_threads: int = Field(2, ge=1)
+    inter_op_threads: int = Field(1, ge=1)
+    providers: list[str] = ["CPUExecutionProvider"]
+    warmup_runs: int = Field(2, ge=0)
+
+    # --- server -------------------------------------------------------------------------
+    host: str = "0.0.0.0"
+    port: int = Field(8000, ge=1, le=65535)
+    workers: int = Field(1, ge=1)
+    shutdown_grace_s: float = Field(20.0, ge=0)
+    log_level: str = "info"
+
+    # --- decisions ----------------------------------------------------------------------
+    score_threshold: float | None = Field(None, ge=0, le=1)  # None: the model's own threshold
+    mc_mask_threshold: float = Field(0.5, ge=0, le=1)
+    mc_box_threshold: float = Field(0.5, ge=0, le=1)
+    # One modality left: "unsafe" marks every object unsafe (conservative); "score" keeps
+    # objects whose detection score reaches degraded_score_threshold.
+    degraded_policy: Literal["unsafe", "score"] = "unsafe"
+    degraded_score_threshold: float = Field(0.95, ge=0, le=1)
+
+    # --- depth input --------------------------------------------------------------------
+    depth_png_scale_m: float = Field(0.001, gt=0)  # metres per unit of a 16-bit PNG (mm)
+    depth_min_m: float = Field(0.05, ge=0)
+    depth_max_m: float = Field(5.0, gt=0)
+    # The issue treats NaN/inf in a float depth upload as bad input (422); a camera that marks
+    # holes with NaN can set this to treat them as invalid pixels instead.
+    depth_nonfinite_as_invalid: bool = False
+    # Same aspect ratio within this relative tolerance: depth is resized to the RGB size.
+    aspect_tolerance: float = Field(0.01, ge=0, le=0.2)
+
+    # --- sensor health ------------------------------------------------------------------
+    rgb_dark_level: int = Field(16, ge=0, le=255)  # a pixel whose brightest channel is <= this
+    rgb_black_fraction: float = Field(0.98, gt=0, le=1)
+    rgb_bright_level: int = Field(250, ge=0, le=255)  # a pixel whose darkest channel is >= this
+    rgb_saturated_fraction: float = Field(0.9, gt=0, le=1)
+    rgb_constant_std: float = Field(2.0, ge=0)  # grey-level std below this: frozen/flat frame
+    depth_max_invalid_fraction: float = Field(0.9, gt=0, le=1)
+    depth_constant_range_m: float = Field(1e-4, ge=0)
+
+    # --- limits -------------------------------------------------------------------------
+    max_upload_bytes: int = Field(32 * 1024 * 1024, ge=1024)
+    max_pixels: int = Field(4096 * 4096, ge=1)
+    request_timeout_s: float = Field(10.0, gt=0)
+    max_concurrency: int = Field(1, ge=1)  # model calls at once (each uses intra_op_threads)
+    max_queue: int = Field(8, ge=0)  # requests waiting for a slot; beyond it: 503
+    retry_after_s: int = Field(1, ge=1)
+
+    # --- access, observability, dashboard -----------------------------------------------
+    api_key: SecretStr | None = None
+    latency_slo_s: float = Field(0.5, gt=0)  # becomes a histogram bucket edge
+    request_window: int = Field(100, ge=0)
+    dashboard_dir: Path = REPO_ROOT / "dashboard"
+
+    @model_validator(mode="after")
+    def _check_depth_range(self) -> Settings:
+        if self.depth_min_m >= self.depth_max_m:
+            raise ValueError("depth_min_m must be below depth_max_m")
+        return self
+
+
+@lru_cache
+def get_settings() -> Settings:
+    """The process-wide settings, read from the environment once."""
+    return Settings()
