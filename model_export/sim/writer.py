@@ -259,6 +259,10 @@ def generate(
         "generator": generator_name(),
     }
     _check_config(out_path, config)
+    # A run killed mid-write can leave *.tmp files (never a truncated final file): drop them.
+    for sub in ("rgb", "depth", PARTS_DIR):
+        for stale in (out_path / sub).glob("*.tmp*"):
+            stale.unlink(missing_ok=True)
     todo = pending_scenes(out_path, num_scenes)
     partial = limit is not None and limit < len(todo)
     if limit is not None:
