@@ -26,12 +26,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--out",
         required=True,
+        default=argparse.SUPPRESS,  # no "(default: None)" in --help
         metavar="DIR",
         help="output folder; created if missing, resumed if it holds a partial run",
     )
     parser.add_argument(
         "--split",
         required=True,
+        default=argparse.SUPPRESS,  # no "(default: None)" in --help
         choices=SPLITS,
         help=(
             f"which split to generate: train/val/test use objects "
@@ -43,6 +45,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--scenes",
         required=True,
+        default=argparse.SUPPRESS,  # no "(default: None)" in --help
         type=int,
         metavar="N",
         help="number of scenes (images) to generate; scene i is the same whatever N is",
@@ -50,6 +53,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--seed",
         required=True,
+        default=argparse.SUPPRESS,  # no "(default: None)" in --help
         type=int,
         metavar="S",
         help="base random seed; the same seed, split and size give byte-identical files",
@@ -57,10 +61,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--size",
         type=_size,
-        default=DEFAULT_SIZE,
+        default=f"{DEFAULT_SIZE[0]}x{DEFAULT_SIZE[1]}",  # argparse passes it through _size
         metavar="HxW",
-        help=f"image height x width in pixels, at most {MAX_SIZE[0]}x{MAX_SIZE[1]} "
-        f"(default {DEFAULT_SIZE[0]}x{DEFAULT_SIZE[1]})",
+        help=f"image height x width in pixels, at most {MAX_SIZE[0]}x{MAX_SIZE[1]}",
     )
     parser.add_argument(
         "--workers",
