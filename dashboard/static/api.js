@@ -1,0 +1,49 @@
+// JSON and image requests to the service (shapes in docs/api.md), with the optional API key.
+
+const KEY_STORAGE = "mmrnet.apiKey";
+
+export class AuthRequired extends Error {}
+
+export class HttpError extends Error {
+  constructor(status, body) {
+    super(body?.error?.message || `HTTP ${status}`);
+    this.status = status;
+    this.code = body?.error?.code;
+  }
+}
+
+export function setApiKey(key) {
+  if (key) localStorage.setItem(KEY_STORAGE, key);
+  else localStorage.removeItem(KEY_STORAGE);
+}
+
+function headers() {
+  const key = localStorage.getItem(KEY_STORAGE);
+  return key ? { "X-API-Key": key } : {};
+}
+
+async function request(path) {
+  const response = await fetch(path, { headers: headers(), cache: "no-store" });
+  if (response.status === 401) throw new AuthRequired();
+  if (!response.ok) {
+    let body = null;
+    try { body = await response.json(); } catch { /* not JSON */ }
+    throw new HttpError(response.status, body);
+  }
+  return response;
+}
+
+export async function getJson(path) {
+  return (await request(path)).json();
+}
+
+export const api = {
+  model: () => getJson("/v1/model"),
+  requests: (limit) => getJson(`/v1/requests?limit=${encodeURIComponent(limit)}`),
+  request: (id) => getJson(`/v1/requests/${encodeURIComponent(id)}`),
+  /** The overlay PNG as an object URL (fetched, so the API key header can be sent). */
+  overlayUrl: async (id) => {
+    const blob = await (await request(`/v1/requests/${encodeURIComponent(id)}/overlay.png`)).blob();
+    return URL.createObjectURL(blob);
+  },
+};
