@@ -266,3 +266,13 @@ def test_sensor_noise_grows_with_distance_and_edges_drop() -> None:
     inside = d[mask]
     assert ((inside == 0) | (np.abs(inside.astype(int) - 900) < 10)).all()
     assert (inside == 0).any() and (inside > 0).any()
+
+
+def test_no_scratch_left_behind(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    import tempfile
+
+    scratch_root = tmp_path / "tmp"
+    scratch_root.mkdir()
+    monkeypatch.setattr(tempfile, "tempdir", str(scratch_root))  # forked workers inherit it
+    generate(tmp_path / "out", "train", 2, SEED, height=H, width=W, workers=2, progress=False)
+    assert list(scratch_root.iterdir()) == []

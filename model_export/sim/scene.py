@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import colorsys
 import os
+import shutil
 import sys
 import tempfile
 import time
@@ -58,23 +59,27 @@ class SceneResult:
 class SceneSimulator:
     """Owns one pybullet client; renders scenes on demand. One per worker process."""
 
-    def __init__(self) -> None:
+    def __init__(self, scratch_dir: str | None = None) -> None:
+        """``scratch_dir`` holds the tray texture files; shared by workers, owned by the caller.
+
+        Without one, a private folder is made and removed by :meth:`close`.
+        """
         import pybullet_data
 
         p = _import_pybullet()
         self.p = p
         self.data_path = pybullet_data.getDataPath()
         self.client = p.connect(p.DIRECT)
-        self.tmpdir = tempfile.mkdtemp(prefix="mmrnet-sim-")
+        self._own_tmpdir = scratch_dir is None
+        self.tmpdir = scratch_dir or tempfile.mkdtemp(prefix="mmrnet-sim-")
 
     def close(self) -> None:
-        """Disconnect the client and remove the texture scratch folder."""
+        """Disconnect the client and remove the scratch folder if this simulator made it."""
         try:
             self.p.disconnect(physicsClientId=self.client)
         finally:
-            for name in os.listdir(self.tmpdir):
-                os.remove(os.path.join(self.tmpdir, name))
-            os.rmdir(self.tmpdir)
+            if self._own_tmpdir:
+                shutil.rmtree(self.tmpdir, ignore_errors=True)
 
     # -- world ----------------------------------------------------------------------------
 
@@ -115,7 +120,11 @@ class SceneSimulator:
         path = os.path.join(self.tmpdir, f"tray_texture_{k:02d}.png")
         if not os.path.exists(path):
             tex = busy_texture(np.random.default_rng([0x7EC, k]), 128, 128)
-            cv2.imwrite(path, np.rint(tex[:, :, ::-1] * 255).astype(np.uint8))
+            # Written under a private name, then renamed: workers sharing the folder never
+            # see a half-written file.
+            tmp = os.path.join(self.tmpdir, f"tray_texture_{k:02d}.{os.getpid()}.png")
+            cv2.imwrite(tmp, np.rint(tex[:, :, ::-1] * 255).astype(np.uint8))
+            os.replace(tmp, path)
         return path
 
     def _drop_objects(self, rng: np.random.Generator, split: str) -> list[dict[str, Any]]:

@@ -12,8 +12,10 @@ from __future__ import annotations
 import json
 import multiprocessing as mp
 import os
+import shutil
 import signal
 import sys
+import tempfile
 import time
 from collections.abc import Callable, Iterable, Iterator
 from importlib import metadata
@@ -103,7 +105,7 @@ def _init_worker(job: dict[str, Any], ignore_sigint: bool) -> None:
 
     _JOB.clear()
     _JOB.update(job)
-    _SIM = SceneSimulator()
+    _SIM = SceneSimulator(scratch_dir=job["scratch"])
 
 
 def _close_worker() -> None:
@@ -267,15 +269,35 @@ def generate(
     partial = limit is not None and limit < len(todo)
     if limit is not None:
         todo = todo[:limit]
-    job = {"out": str(out_path), **config}
     workers = min(workers, max(1, len(todo)))
+    # The parent owns the scratch folder: pool workers exit without running any cleanup.
+    scratch = tempfile.mkdtemp(prefix="mmrnet-sim-")
+    job = {"out": str(out_path), "scratch": scratch, **config}
+    try:
+        _run_all(job, todo, workers, progress, on_scene)
+    finally:
+        shutil.rmtree(scratch, ignore_errors=True)
+    if partial:
+        return out_path / "annotations.json"
+    merge_annotations(out_path, config, num_scenes)
+    return out_path / "annotations.json"
+
+
+def _run_all(
+    job: dict[str, Any],
+    todo: list[int],
+    workers: int,
+    progress: bool,
+    on_scene: Callable[[int, dict[str, float]], None] | None,
+) -> None:
+    """Render the scenes ``todo`` with a progress bar (serially when ``workers`` is 1)."""
     if todo:
         from tqdm import tqdm
 
         bar = tqdm(
             total=len(todo),
             unit="scene",
-            desc=f"sim {split}",
+            desc=f"sim {job['split']}",
             disable=not progress,
             dynamic_ncols=True,
         )
@@ -289,7 +311,3 @@ def generate(
                     on_scene(index, timings)
         finally:
             bar.close()
-    if partial:
-        return out_path / "annotations.json"
-    merge_annotations(out_path, config, num_scenes)
-    return out_path / "annotations.json"
