@@ -47,9 +47,7 @@ class SoftGateFusion(nn.Module):
             stacked_input = torch.cat(per_modality, dim=1)
             logits = torch.stack([gate(stacked_input) for gate in gates], dim=1)
             w = torch.softmax(logits + mask[:, :, None, None, None], dim=1)
-            fused[name] = torch.cat(
-                [f * w[:, m] for m, f in enumerate(per_modality)], dim=1
-            )
+            fused[name] = torch.cat([f * w[:, m] for m, f in enumerate(per_modality)], dim=1)
             weights[name] = w
         return fused, weights
 

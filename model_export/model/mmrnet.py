@@ -13,7 +13,7 @@ from collections import OrderedDict
 import torch
 from torch import nn
 from torchvision.models.detection.anchor_utils import AnchorGenerator
-from torchvision.models.detection.faster_rcnn import FastRCNNConvFCHead, FastRCNNPredictor
+from torchvision.models.detection.faster_rcnn import FastRCNNPredictor, TwoMLPHead
 from torchvision.models.detection.image_list import ImageList
 from torchvision.models.detection.mask_rcnn import MaskRCNNHeads, MaskRCNNPredictor
 from torchvision.models.detection.roi_heads import RoIHeads
@@ -67,12 +67,9 @@ class MMRNet(nn.Module):
         pool_names = list(FEATURE_NAMES)
         self.roi_heads = RoIHeads(
             box_roi_pool=MultiScaleRoIAlign(pool_names, output_size=7, sampling_ratio=2),
-            box_head=FastRCNNConvFCHead(
-                (c.fpn_channels, 7, 7),
-                [c.fpn_channels],
-                [c.box_head_dim],
-                norm_layer=group_norm,
-            ),
+            # No normalisation in the RoI heads: GroupNorm's ONNX decomposition cannot
+            # reshape an empty batch of RoIs, which is what an image without objects gives.
+            box_head=TwoMLPHead(c.fpn_channels * 7 * 7, c.box_head_dim),
             box_predictor=FastRCNNPredictor(c.box_head_dim, c.num_classes),
             fg_iou_thresh=0.5,
             bg_iou_thresh=0.5,
@@ -83,9 +80,7 @@ class MMRNet(nn.Module):
             nms_thresh=0.5,
             detections_per_img=c.detections_per_image,
             mask_roi_pool=MultiScaleRoIAlign(pool_names, output_size=14, sampling_ratio=2),
-            mask_head=MaskRCNNHeads(
-                c.fpn_channels, [c.fpn_channels] * c.mask_head_layers, 1, norm_layer=group_norm
-            ),
+            mask_head=MaskRCNNHeads(c.fpn_channels, [c.fpn_channels] * c.mask_head_layers, 1),
             mask_predictor=MaskRCNNPredictor(c.fpn_channels, c.fpn_channels, c.num_classes),
         )
 
@@ -120,9 +115,7 @@ class MMRNet(nn.Module):
         pyramid = self.fpn(fused)
         batch = presence.shape[0]
         anchor_ref = next(iter(pyramid.values()))
-        images = ImageList(
-            anchor_ref.new_zeros((batch, 1, *image_shape)), [image_shape] * batch
-        )
+        images = ImageList(anchor_ref.new_zeros((batch, 1, *image_shape)), [image_shape] * batch)
         proposals, rpn_losses = self.rpn(images, pyramid, targets)
         detections, roi_losses = self.roi_heads(pyramid, proposals, images.image_sizes, targets)
         return detections, {**rpn_losses, **roi_losses}, gate_weights

@@ -33,7 +33,10 @@ def paste_masks(
         m = prob.shape[0]
         # Affine map from the box-frame grid to image pixels (pixel centres), as RoIAlign samples.
         affine = np.array(
-            [[bw / m, 0, x0 - ix0 + bw / (2 * m) - 0.5], [0, bh / m, y0 - iy0 + bh / (2 * m) - 0.5]],
+            [
+                [bw / m, 0, x0 - ix0 + bw / (2 * m) - 0.5],
+                [0, bh / m, y0 - iy0 + bh / (2 * m) - 0.5],
+            ],
             dtype=np.float32,
         )
         warped = cv2.warpAffine(
@@ -63,7 +66,10 @@ def decode_rle(rles: list[dict]) -> np.ndarray:
     if not rles:
         return np.zeros((0, 0, 0), dtype=bool)
     fixed = [
-        {**r, "counts": r["counts"].encode("ascii") if isinstance(r["counts"], str) else r["counts"]}
+        {
+            **r,
+            "counts": r["counts"].encode("ascii") if isinstance(r["counts"], str) else r["counts"],
+        }
         for r in rles
     ]
     return mask_utils.decode(fixed).transpose(2, 0, 1).astype(bool)

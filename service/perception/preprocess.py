@@ -22,8 +22,7 @@ class DepthUnusableError(ValueError):
 
     def __init__(self, invalid_fraction: float, max_invalid_fraction: float) -> None:
         super().__init__(
-            f"{invalid_fraction:.1%} of depth pixels are invalid "
-            f"(limit {max_invalid_fraction:.0%})"
+            f"{invalid_fraction:.1%} of depth pixels are invalid (limit {max_invalid_fraction:.0%})"
         )
         self.invalid_fraction = invalid_fraction
 

@@ -1,0 +1,89 @@
+"""Training augmentation that reflects real sensors, applied before shared preprocessing."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, replace
+
+import cv2
+import numpy as np
+
+
+@dataclass(frozen=True)
+class SceneArrays:
+    """A raw scene: uint8 RGB [H, W, 3], depth in metres [H, W] (NaN = invalid), masks [K, H, W]."""
+
+    rgb: np.ndarray
+    depth_m: np.ndarray
+    masks: np.ndarray
+    materials: tuple[str, ...]
+
+
+@dataclass
+class Augmenter:
+    """Flips, scale jitter, colour jitter on RGB, depth noise and dropout patches."""
+
+    rng: np.random.Generator
+    flip_prob: float = 0.5
+    scale_range: tuple[float, float] = (0.8, 1.25)
+    brightness: float = 0.3
+    contrast: float = 0.3
+    saturation: float = 0.3
+    depth_noise_m: float = 0.003
+    dropout_patches: tuple[int, int] = (0, 6)
+
+    def __call__(self, scene: SceneArrays) -> SceneArrays:
+        scene = self._flip(scene)
+        scene = self._scale(scene)
+        return replace(scene, rgb=self._colour(scene.rgb), depth_m=self._depth(scene.depth_m))
+
+    def _flip(self, s: SceneArrays) -> SceneArrays:
+        if self.rng.random() < self.flip_prob:
+            s = replace(
+                s, rgb=s.rgb[:, ::-1], depth_m=s.depth_m[:, ::-1], masks=s.masks[:, :, ::-1]
+            )
+        if self.rng.random() < self.flip_prob:
+            s = replace(s, rgb=s.rgb[::-1], depth_m=s.depth_m[::-1], masks=s.masks[:, ::-1])
+        return replace(
+            s,
+            rgb=np.ascontiguousarray(s.rgb),
+            depth_m=np.ascontiguousarray(s.depth_m),
+            masks=np.ascontiguousarray(s.masks),
+        )
+
+    def _scale(self, s: SceneArrays) -> SceneArrays:
+        """Zoom by a random factor about a random centre, keeping the image size."""
+        h, w = s.rgb.shape[:2]
+        f = float(self.rng.uniform(*self.scale_range))
+        cx, cy = self.rng.uniform(0.3, 0.7) * w, self.rng.uniform(0.3, 0.7) * h
+        affine = np.array([[f, 0, (1 - f) * cx], [0, f, (1 - f) * cy]], np.float32)
+
+        def warp(a: np.ndarray, interp: int, fill: float) -> np.ndarray:
+            return cv2.warpAffine(a, affine, (w, h), flags=interp, borderValue=fill)
+
+        masks = (
+            np.stack([warp(m, cv2.INTER_NEAREST, 0) for m in s.masks]) if len(s.masks) else s.masks
+        )
+        return replace(
+            s,
+            rgb=warp(s.rgb, cv2.INTER_LINEAR, 0),
+            depth_m=warp(s.depth_m, cv2.INTER_NEAREST, np.nan),
+            masks=masks,
+        )
+
+    def _colour(self, rgb: np.ndarray) -> np.ndarray:
+        x = rgb.astype(np.float32)
+        x *= 1 + self.rng.uniform(-self.brightness, self.brightness)
+        mean = x.mean()
+        x = (x - mean) * (1 + self.rng.uniform(-self.contrast, self.contrast)) + mean
+        grey = x.mean(axis=2, keepdims=True)
+        x = (x - grey) * (1 + self.rng.uniform(-self.saturation, self.saturation)) + grey
+        return np.clip(x, 0, 255).astype(np.uint8)
+
+    def _depth(self, depth: np.ndarray) -> np.ndarray:
+        d = depth + self.rng.normal(0, self.depth_noise_m, depth.shape).astype(np.float32)
+        h, w = d.shape
+        for _ in range(int(self.rng.integers(*self.dropout_patches, endpoint=True))):
+            ph, pw = int(self.rng.integers(4, h // 6)), int(self.rng.integers(4, w // 6))
+            y, x = int(self.rng.integers(0, h - ph)), int(self.rng.integers(0, w - pw))
+            d[y : y + ph, x : x + pw] = np.nan
+        return d

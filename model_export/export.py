@@ -1,0 +1,204 @@
+"""Export a trained checkpoint to ONNX (TorchScript exporter) and write its model card.
+
+The graph takes ``rgb``, ``depth`` and ``presence`` and returns the detections of
+the fused pass and both unimodal passes, computed from one run of each backbone,
+plus the fused pass's gate weights (docs/contracts.md, section 3).
+"""
+
+from __future__ import annotations
+
+import argparse
+import hashlib
+import json
+from pathlib import Path
+from typing import Any
+
+OPSET = 17
+PASS_MASKS = {"fused": (1.0, 1.0), "rgb": (1.0, 0.0), "depth": (0.0, 1.0)}
+GATE_SCALE = "1"  # stride 8
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--checkpoint", required=True, type=Path, help="training checkpoint")
+    parser.add_argument("--out", required=True, type=Path, help="output .onnx path")
+    parser.add_argument(
+        "--passes",
+        choices=["all", "fused"],
+        default="all",
+        help="all: fused + RGB-only + depth-only (MC scoring); fused: the fused pass alone",
+    )
+    parser.add_argument("--name", help="model name (default: the output file's stem)")
+    parser.add_argument("--version", default="0.1.0", help="model version")
+
+
+def run(args: argparse.Namespace) -> int:
+    from model_export.training import load_checkpoint
+
+    model, meta = load_checkpoint(args.checkpoint)
+    passes = ("fused", "rgb", "depth") if args.passes == "all" else ("fused",)
+    name = args.name or args.out.stem
+    export_onnx(model, args.out, passes, name, args.version)
+    card = model_card(model, meta, args.checkpoint, args.out, name, args.version, passes)
+    card_path = args.out.with_suffix(".json")
+    if card_path.exists():  # keep evaluation results of an earlier export of the same name
+        card["evaluation"] = json.loads(card_path.read_text()).get("evaluation", {})
+    write_card(card, card_path)
+    print(f"wrote {args.out} ({args.out.stat().st_size / 2**20:.1f} MiB) and {card_path}")
+    return 0
+
+
+def export_graph(model, passes: tuple[str, ...]):
+    """The exported module: backbones once, then fusion and heads per pass."""
+    import torch
+
+    class ExportGraph(torch.nn.Module):
+        def __init__(self) -> None:
+            super().__init__()
+            self.model = model
+
+        def forward(self, rgb: torch.Tensor, depth: torch.Tensor, presence: torch.Tensor):
+            p = presence[None]
+            features = self.model.extract(rgb, depth, p)
+            outputs: list[torch.Tensor] = []
+            gates = None
+            for name in passes:
+                mask = torch.tensor(PASS_MASKS[name], dtype=p.dtype)
+                det, _, weights = self.model.detect(features, p * mask, tuple(rgb.shape[-2:]))
+                d = det[0]
+                outputs += [d["boxes"], d["scores"], d["masks"][:, 0]]
+                if name == "fused" and GATE_SCALE in weights:
+                    gates = weights[GATE_SCALE][0].mean(dim=1)
+            if gates is not None:
+                outputs.append(gates)
+            return tuple(outputs)
+
+    return ExportGraph().eval()
+
+
+def output_names(model, passes: tuple[str, ...]) -> list[str]:
+    names = [f"{p}_{k}" for p in passes for k in ("boxes", "scores", "masks")]
+    if model.config.variant == "gated":
+        names.append("gate_weights")
+    return names
+
+
+def export_onnx(model, out: Path, passes: tuple[str, ...], name: str, version: str) -> None:
+    import onnx
+    import torch
+
+    c = model.config
+    graph = export_graph(model, passes)
+    inputs = (
+        torch.zeros(1, 3, c.input_height, c.input_width),
+        torch.zeros(1, 1, c.input_height, c.input_width),
+        torch.ones(2),
+    )
+    names = output_names(model, passes)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    torch.onnx.export(
+        graph,
+        inputs,
+        str(out),
+        dynamo=False,
+        opset_version=OPSET,
+        input_names=["rgb", "depth", "presence"],
+        output_names=names,
+        dynamic_axes={n: {0: f"n_{n.split('_')[0]}"} for n in names if n != "gate_weights"},
+    )
+    proto = onnx.load(str(out))
+    metadata = {
+        "name": name,
+        "version": version,
+        "variant": c.variant,
+        "input_height": str(c.input_height),
+        "input_width": str(c.input_width),
+        "mask_size": "28",
+        "score_threshold": str(c.score_threshold),
+        "passes": ",".join(passes),
+    }
+    del proto.metadata_props[:]
+    for key, value in metadata.items():
+        proto.metadata_props.add(key=key, value=value)
+    onnx.save(proto, str(out))
+
+
+def model_card(
+    model, meta: dict[str, Any], checkpoint: Path, out: Path, name: str, version: str, passes
+) -> dict[str, Any]:
+    run_dir = checkpoint.parent
+    run_info = (
+        json.loads((run_dir / "run.json").read_text()) if (run_dir / "run.json").exists() else {}
+    )
+    settings = meta.get("settings", {})
+    return {
+        "name": name,
+        "version": version,
+        "file": out.name,
+        "sha256": hashlib.sha256(out.read_bytes()).hexdigest(),
+        "size_mib": round(out.stat().st_size / 2**20, 2),
+        "variant": model.config.variant,
+        "dynamic_ensemble": settings.get("dynamic_ensemble"),
+        "model": model.config.to_dict(),
+        "parameters_m": round(sum(p.numel() for p in model.parameters()) / 1e6, 2),
+        "passes": list(passes),
+        "onnx_opset": OPSET,
+        "training": {
+            "command": run_info.get("command"),
+            "data": run_info.get("data", {}),
+            "train_scenes": run_info.get("train_scenes"),
+            "steps": meta.get("step"),
+            "batch_size": settings.get("batch_size"),
+            "seed": settings.get("seed"),
+            "wall_time_s": round(meta.get("elapsed_s", 0.0)),
+            "hardware": meta.get("hardware"),
+        },
+        "evaluation": {},
+    }
+
+
+def write_card(card: dict[str, Any], path: Path) -> None:
+    """Write the card JSON and its rendered Markdown beside it."""
+    path.write_text(json.dumps(card, indent=2) + "\n")
+    path.with_suffix(".md").write_text(render_card(card))
+
+
+def render_card(card: dict[str, Any]) -> str:
+    t = card["training"]
+    lines = [
+        f"# Model card: {card['name']} {card['version']}",
+        "",
+        f"- Variant: `{card['variant']}` (dynamic ensemble: {card['dynamic_ensemble']}), "
+        f"{card['parameters_m']} M parameters, ONNX opset {card['onnx_opset']}, "
+        f"{card['size_mib']} MiB",
+        f"- Input: {card['model']['input_height']}x{card['model']['input_width']}, "
+        f"backbone ResNet-{card['model']['backbone_depth']} to layer3 (GroupNorm), x2",
+        f"- Passes: {', '.join(card['passes'])}",
+        f"- Training command: `{t['command']}`",
+        f"- Data: {json.dumps(t['data'])}; {t['train_scenes']} training scenes",
+        f"- Steps: {t['steps']} x batch {t['batch_size']}, seed {t['seed']}, "
+        f"wall time {t['wall_time_s'] / 3600:.2f} h on {t['hardware']}",
+        f"- sha256: `{card['sha256']}`",
+        "",
+        "## Evaluation (`mmrnet eval`)",
+        "",
+    ]
+    evaluation = card.get("evaluation") or {}
+    if not evaluation:
+        lines.append("Not evaluated yet.")
+    for split, result in evaluation.get("splits", {}).items():
+        lines += [
+            f"### {split} ({result['num_scenes']} scenes)",
+            "",
+            "| condition | box AP | mask AP |",
+            "|---|---|---|",
+        ]
+        for condition, ap in result["ap"].items():
+            lines.append(f"| {condition} | {ap['box_ap']:.1f} | {ap['mask_ap']:.1f} |")
+        mc = result.get("mc") or {}
+        if mc.get("image_mask") is not None:
+            lines += [
+                "",
+                f"Image MC score: box {mc['image_box']:.3f}, mask {mc['image_mask']:.3f}",
+                "",
+            ]
+    return "\n".join(lines) + "\n"

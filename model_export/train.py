@@ -1,0 +1,99 @@
+"""Train an MMRNet variant with dynamic ensemble learning.
+
+Every iteration draws one input condition (both, RGB only, depth only) and trains
+with the other modality absent: its input is zeroed and its presence is 0
+(paper, Methodology 3.1). ``--no-dynamic-ensemble`` always trains with both, to
+reproduce the paper's ablation. Multi-GPU: launch under ``torchrun``; each
+process trains on its shard through PyTorch DDP.
+"""
+
+from __future__ import annotations
+
+import argparse
+from dataclasses import dataclass
+from pathlib import Path
+
+
+@dataclass(frozen=True)
+class Profile:
+    steps: int
+    batch_size: int
+    lr: float
+    warmup: int
+    val_every: int
+    val_scenes: int
+    checkpoint_every: int
+    loader_workers: int
+
+
+PROFILES = {
+    # Sized for this project's 2-core CPU machine: ~0.6 s/step at 240x320.
+    "cpu": Profile(8000, 2, 3e-4, 300, 1000, 40, 100, 1),
+    "gpu": Profile(30000, 8, 6e-4, 1000, 2000, 100, 500, 6),
+    # A few iterations on tiny scenes: what CI runs.
+    "tiny": Profile(6, 2, 3e-4, 2, 3, 2, 3, 0),
+}
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--data", required=True, type=Path, help="training split directory")
+    parser.add_argument("--val", type=Path, help="validation split directory (periodic AP)")
+    parser.add_argument("--out", required=True, type=Path, help="run directory (checkpoints, logs)")
+    parser.add_argument("--variant", default="gated", choices=["rgb", "depth", "concat", "gated"])
+    parser.add_argument("--profile", default="cpu", choices=sorted(PROFILES))
+    parser.add_argument("--steps", type=int, help="training iterations (default: the profile's)")
+    parser.add_argument("--batch-size", type=int, help="scenes per iteration and process")
+    parser.add_argument("--lr", type=float, help="peak AdamW learning rate")
+    parser.add_argument(
+        "--no-dynamic-ensemble",
+        action="store_true",
+        help="always train with both modalities (the paper's ablation)",
+    )
+    parser.add_argument(
+        "--condition-probs",
+        type=float,
+        nargs=3,
+        default=(1 / 3, 1 / 3, 1 / 3),
+        metavar=("BOTH", "RGB", "DEPTH"),
+        help="probabilities of the dynamic-ensemble conditions",
+    )
+    parser.add_argument("--size", default="240x320", help="model input HxW")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--threads", type=int, default=2, help="torch CPU threads")
+    parser.add_argument("--resume", action="store_true", help="continue from OUT/last.pt")
+    parser.add_argument("--limit", type=int, help="use only the first N training scenes")
+    parser.add_argument(
+        "--time-budget", type=float, help="stop (with a checkpoint) after this many minutes"
+    )
+
+
+def run(args: argparse.Namespace) -> int:
+    from model_export.training import Trainer, TrainSettings
+
+    profile = PROFILES[args.profile]
+    height, width = (int(v) for v in args.size.lower().split("x"))
+    settings = TrainSettings(
+        data=args.data,
+        val=args.val,
+        out=args.out,
+        variant=args.variant,
+        profile=args.profile,
+        steps=args.steps or profile.steps,
+        batch_size=args.batch_size or profile.batch_size,
+        lr=args.lr or profile.lr,
+        warmup=min(profile.warmup, max((args.steps or profile.steps) // 10, 1)),
+        val_every=profile.val_every,
+        val_scenes=profile.val_scenes,
+        checkpoint_every=profile.checkpoint_every,
+        loader_workers=profile.loader_workers,
+        dynamic_ensemble=not args.no_dynamic_ensemble,
+        condition_probs=tuple(args.condition_probs),
+        size=(height, width),
+        seed=args.seed,
+        threads=args.threads,
+        resume=args.resume,
+        limit=args.limit,
+        time_budget_s=args.time_budget * 60 if args.time_budget else None,
+    )
+    Trainer(settings).fit()
+    return 0

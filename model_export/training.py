@@ -1,0 +1,340 @@
+"""The training loop behind ``mmrnet train`` (torch only; the CLI is in train.py)."""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import random
+import sys
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from torch.utils.data import DataLoader, DistributedSampler, RandomSampler
+
+from model_export.data.augment import Augmenter
+from model_export.data.dataset import BinPickingDataset, Sample
+from model_export.evaluate import CONDITIONS, evaluate_ap
+from model_export.model import ModelConfig, build_model
+from model_export.predict import TorchPredictor
+
+# The dynamic-ensemble conditions, as the presence of (rgb, depth).
+CONDITION_PRESENCE = {"both": (1.0, 1.0), "rgb_only": (1.0, 0.0), "depth_only": (0.0, 1.0)}
+
+
+@dataclass
+class TrainSettings:
+    data: Path
+    val: Path | None
+    out: Path
+    variant: str
+    profile: str
+    steps: int
+    batch_size: int
+    lr: float
+    warmup: int
+    val_every: int
+    val_scenes: int
+    checkpoint_every: int
+    loader_workers: int
+    dynamic_ensemble: bool
+    condition_probs: tuple[float, float, float]
+    size: tuple[int, int]
+    seed: int
+    threads: int
+    resume: bool
+    limit: int | None
+    time_budget_s: float | None
+
+
+def collate(
+    samples: list[Sample],
+) -> tuple[torch.Tensor, torch.Tensor, list[dict[str, torch.Tensor]]]:
+    rgb = torch.from_numpy(np.stack([s.rgb for s in samples]))
+    depth = torch.from_numpy(np.stack([s.depth for s in samples]))
+    targets = [
+        {
+            "boxes": torch.from_numpy(s.boxes),
+            "labels": torch.ones(len(s.boxes), dtype=torch.int64),
+            "masks": torch.from_numpy(s.masks),
+        }
+        for s in samples
+    ]
+    return rgb, depth, targets
+
+
+class AugmentedView(torch.utils.data.Dataset):
+    """A dataset whose augmentation RNG is seeded per (epoch-free) item draw and worker."""
+
+    def __init__(self, root: Path, size: tuple[int, int], seed: int, limit: int | None) -> None:
+        self.base = BinPickingDataset(root, size, limit=limit)
+        self.seed = seed
+        self.draws = 0
+
+    def __len__(self) -> int:
+        return len(self.base)
+
+    def __getitem__(self, index: int) -> Sample:
+        self.draws += 1
+        info = torch.utils.data.get_worker_info()
+        worker = info.id if info else 0
+        rng = np.random.default_rng((self.seed, worker, index, self.draws))
+        self.base.augmenter = Augmenter(rng)
+        return self.base[index]
+
+
+def cosine_lr(step: int, warmup: int, progress: float, peak: float) -> float:
+    """Linear warm-up over ``warmup`` steps, then cosine decay to 2% at ``progress`` = 1."""
+    if step < warmup:
+        return peak * (step + 1) / warmup
+    return peak * (0.02 + 0.98 * 0.5 * (1 + math.cos(math.pi * min(progress, 1.0))))
+
+
+class Trainer:
+    def __init__(self, settings: TrainSettings) -> None:
+        self.s = settings
+        self.distributed = "WORLD_SIZE" in os.environ and int(os.environ["WORLD_SIZE"]) > 1
+        if self.distributed:
+            torch.distributed.init_process_group("nccl" if torch.cuda.is_available() else "gloo")
+        self.rank = int(os.environ.get("RANK", "0"))
+        local_rank = int(os.environ.get("LOCAL_RANK", "0"))
+        self.device = (
+            torch.device("cuda", local_rank) if torch.cuda.is_available() else torch.device("cpu")
+        )
+        torch.set_num_threads(settings.threads)
+        random.seed(settings.seed + self.rank)
+        np.random.seed(settings.seed + self.rank)
+        torch.manual_seed(settings.seed)
+        self.config = ModelConfig(
+            variant=settings.variant, input_height=settings.size[0], input_width=settings.size[1]
+        )
+        self.model = build_model(self.config).to(self.device)
+        self.optimizer = torch.optim.AdamW(
+            self.model.parameters(), lr=settings.lr, weight_decay=1e-4
+        )
+        self.step = 0
+        self.elapsed_s = 0.0
+        self.condition_rng = np.random.default_rng((settings.seed, self.rank, 7))
+        settings.out.mkdir(parents=True, exist_ok=True)
+        if settings.resume and (settings.out / "last.pt").exists():
+            self._load(settings.out / "last.pt")
+        self.ddp_model = (
+            torch.nn.parallel.DistributedDataParallel(
+                self.model, device_ids=[local_rank] if self.device.type == "cuda" else None
+            )
+            if self.distributed
+            else self.model
+        )
+
+    # -- conditions -----------------------------------------------------------------------
+    def draw_condition(self) -> str:
+        if not self.s.dynamic_ensemble or self.config.variant in ("rgb", "depth"):
+            return {"rgb": "rgb_only", "depth": "depth_only"}.get(self.config.variant, "both")
+        probs = np.asarray(self.s.condition_probs, dtype=np.float64)
+        return str(self.condition_rng.choice(list(CONDITION_PRESENCE), p=probs / probs.sum()))
+
+    def progress(self) -> float:
+        """Fraction of training done: by steps, or by the time budget if that ends first.
+
+        Driving the schedule by both lets a run on a slow or busy machine finish its
+        learning-rate decay within the budget instead of stopping at a high rate.
+        """
+        by_steps = self.step / self.s.steps
+        if not self.s.time_budget_s:
+            return by_steps
+        return max(by_steps, self.elapsed_s / self.s.time_budget_s)
+
+    # -- loop ---------------------------------------------------------------------------
+    def fit(self) -> None:
+        from tqdm import tqdm
+
+        s = self.s
+        data = AugmentedView(s.data, s.size, s.seed + self.step, s.limit)
+        sampler = (
+            DistributedSampler(data, seed=s.seed + self.step)
+            if self.distributed
+            else RandomSampler(data, replacement=True, num_samples=10**9)
+        )
+        loader = DataLoader(
+            data,
+            batch_size=s.batch_size,
+            sampler=sampler,
+            collate_fn=collate,
+            num_workers=s.loader_workers,
+            persistent_workers=s.loader_workers > 0,
+            drop_last=True,
+        )
+        val = BinPickingDataset(s.val, s.size, limit=s.val_scenes) if s.val else None
+        self._write_run_info(len(data))
+        bar = tqdm(
+            total=s.steps, initial=self.step, desc=f"train {s.variant}", disable=self.rank != 0
+        )
+        self.model.train()
+        started = time.monotonic()
+        base_elapsed = self.elapsed_s
+        batches = iter(loader)
+        while self.step < s.steps:
+            rgb, depth, targets = next(batches)
+            condition = self.draw_condition()
+            losses = self._train_step(rgb, depth, targets, condition)
+            self.step += 1
+            self.elapsed_s = base_elapsed + time.monotonic() - started
+            bar.update(1)
+            bar.set_postfix(loss=f"{losses['loss']:.3f}", cond=condition[:5])
+            if self.rank == 0:
+                self._log({"step": self.step, "condition": condition, **losses})
+            if val is not None and (self.step % s.val_every == 0 or self.step == s.steps):
+                self._validate(val)
+            if self.step % s.checkpoint_every == 0 or self.step == s.steps:
+                self._save()
+            if s.time_budget_s and self.elapsed_s >= s.time_budget_s:
+                if val is not None:
+                    self._validate(val)
+                self._save()
+                bar.write(f"time budget reached at step {self.step}")
+                break
+        bar.close()
+        if self.rank == 0:
+            plot_curves(s.out)
+
+    def _train_step(
+        self, rgb: torch.Tensor, depth: torch.Tensor, targets: list[dict], condition: str
+    ) -> dict[str, float]:
+        lr = cosine_lr(self.step, self.s.warmup, self.progress(), self.s.lr)
+        for group in self.optimizer.param_groups:
+            group["lr"] = lr
+        presence = torch.tensor([CONDITION_PRESENCE[condition]] * len(targets))
+        rgb, depth, presence = (t.to(self.device) for t in (rgb, depth, presence))
+        targets = [{k: v.to(self.device) for k, v in t.items()} for t in targets]
+        _, losses = self.ddp_model(rgb, depth, presence, targets)
+        loss = sum(losses.values())
+        if not torch.isfinite(loss):
+            raise FloatingPointError(f"non-finite loss at step {self.step}: {losses}")
+        self.optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(self.model.parameters(), 5.0)
+        self.optimizer.step()
+        return {
+            "loss": float(loss.detach()),
+            "lr": lr,
+            **{k: float(v.detach()) for k, v in losses.items()},
+        }
+
+    def _validate(self, val: BinPickingDataset) -> None:
+        if self.rank != 0:
+            return
+        self.model.eval()
+        predictor = TorchPredictor(self.model, passes=("fused",))
+        with torch.no_grad():
+            result = {c: evaluate_ap(predictor, val, c) for c in CONDITIONS}
+        self.model.train()
+        self._log({"step": self.step, "val": result})
+        summary = ", ".join(f"{c} mask AP {r['mask_ap']:.1f}" for c, r in result.items())
+        print(f"\n[val @ {self.step}] {summary}", flush=True)
+
+    # -- persistence --------------------------------------------------------------------
+    def _log(self, record: dict[str, Any]) -> None:
+        with open(self.s.out / "metrics.jsonl", "a") as f:
+            f.write(json.dumps(record) + "\n")
+
+    def _write_run_info(self, num_scenes: int) -> None:
+        if self.rank != 0:
+            return
+        info = {
+            "command": " ".join(["mmrnet", *sys.argv[1:]]),
+            "data": {
+                "train": dataset_info(self.s.data),
+                "val": dataset_info(self.s.val) if self.s.val else None,
+            },
+            "settings": {
+                k: str(v) if isinstance(v, Path) else v for k, v in asdict(self.s).items()
+            },
+            "model": self.config.to_dict(),
+            "train_scenes": num_scenes,
+            "hardware": hardware_description(self.device),
+            "world_size": int(os.environ.get("WORLD_SIZE", "1")),
+        }
+        (self.s.out / "run.json").write_text(json.dumps(info, indent=2))
+
+    def _save(self) -> None:
+        if self.rank != 0:
+            return
+        state = {
+            "model": self.model.state_dict(),
+            "optimizer": self.optimizer.state_dict(),
+            "step": self.step,
+            "elapsed_s": self.elapsed_s,
+            "config": self.config.to_dict(),
+            "settings": {
+                k: str(v) if isinstance(v, Path) else v for k, v in asdict(self.s).items()
+            },
+            "condition_rng": self.condition_rng.bit_generator.state,
+            "hardware": hardware_description(self.device),
+        }
+        tmp = self.s.out / "last.pt.tmp"
+        torch.save(state, tmp)
+        tmp.replace(self.s.out / "last.pt")
+
+    def _load(self, path: Path) -> None:
+        state = torch.load(path, map_location=self.device, weights_only=False)
+        self.model.load_state_dict(state["model"])
+        self.optimizer.load_state_dict(state["optimizer"])
+        self.step = state["step"]
+        self.elapsed_s = state["elapsed_s"]
+        self.condition_rng.bit_generator.state = state["condition_rng"]
+        print(f"resumed from {path} at step {self.step}", flush=True)
+
+
+def dataset_info(root: Path) -> dict[str, Any]:
+    """The generator's record of a split (seed, size, pool), from its annotations.json."""
+    info = json.loads((root / "annotations.json").read_text()).get("info", {})
+    return {"path": str(root), **info}
+
+
+def hardware_description(device: torch.device) -> str:
+    if device.type == "cuda":
+        return torch.cuda.get_device_name(device)
+    return f"CPU, {torch.get_num_threads()} threads ({os.cpu_count()} cores)"
+
+
+def load_checkpoint(path: str | Path) -> tuple[torch.nn.Module, dict[str, Any]]:
+    """A trained model (eval mode, CPU) and its checkpoint metadata."""
+    state = torch.load(path, map_location="cpu", weights_only=False)
+    model = build_model(ModelConfig(**state["config"]))
+    model.load_state_dict(state["model"])
+    return model.eval(), {k: v for k, v in state.items() if k not in ("model", "optimizer")}
+
+
+def plot_curves(run_dir: Path) -> None:
+    """metrics.jsonl -> curves.png: training loss and validation mask AP per condition."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    records = [json.loads(line) for line in open(run_dir / "metrics.jsonl")]
+    train = [r for r in records if "loss" in r]
+    val = [r for r in records if "val" in r]
+    fig, (ax_loss, ax_ap) = plt.subplots(1, 2, figsize=(11, 4))
+    steps = np.array([r["step"] for r in train])
+    loss = np.array([r["loss"] for r in train])
+    window = max(1, len(loss) // 100)
+    smooth = np.convolve(loss, np.ones(window) / window, mode="valid")
+    ax_loss.plot(steps[window - 1 :], smooth)
+    ax_loss.set(xlabel="step", ylabel="training loss (smoothed)", title="loss")
+    for condition in CONDITIONS:
+        ax_ap.plot(
+            [r["step"] for r in val],
+            [r["val"][condition]["mask_ap"] for r in val],
+            marker="o",
+            label=condition,
+        )
+    ax_ap.set(xlabel="step", ylabel="val mask AP", title="validation")
+    ax_ap.legend()
+    fig.tight_layout()
+    fig.savefig(run_dir / "curves.png", dpi=100)
+    plt.close(fig)
