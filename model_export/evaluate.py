@@ -321,7 +321,8 @@ def render_markdown(report: dict[str, Any]) -> str:
     for name, r in report["splits"].items():
         ap, mc = r["ap"], r["mc"]
         lines.append(
-            f"| {name} | {r['num_scenes']} | {ap['both']['box_ap']:.1f} | {ap['both']['mask_ap']:.1f} "
+            f"| {name} | {r['num_scenes']} | {ap['both']['box_ap']:.1f} "
+            f"| {ap['both']['mask_ap']:.1f} "
             f"| {ap['rgb_off']['mask_ap']:.1f} | {ap['depth_off']['mask_ap']:.1f} "
             f"| {_fmt(mc['image_box'], 100)} | {_fmt(mc['image_mask'], 100)} |"
         )
@@ -336,7 +337,8 @@ def render_markdown(report: dict[str, Any]) -> str:
         for material, m in r["mc"]["by_material"].items():
             lines.append(
                 f"| {name} | {material} | {m['objects']} | {_fmt(m['box'], 100)} "
-                f"| {_fmt(m['mask'], 100)} | {_fmt(m['mask_rgb'], 100)} | {_fmt(m['mask_depth'], 100)} |"
+                f"| {_fmt(m['mask'], 100)} | {_fmt(m['mask_rgb'], 100)} "
+                f"| {_fmt(m['mask_depth'], 100)} |"
             )
     return "\n".join(lines) + "\n"
 

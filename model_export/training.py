@@ -316,7 +316,8 @@ def plot_curves(run_dir: Path) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    records = [json.loads(line) for line in open(run_dir / "metrics.jsonl")]
+    lines = (run_dir / "metrics.jsonl").read_text().splitlines()
+    records = [json.loads(line) for line in lines]
     train = [r for r in records if "loss" in r]
     val = [r for r in records if "val" in r]
     fig, (ax_loss, ax_ap) = plt.subplots(1, 2, figsize=(11, 4))
