@@ -115,3 +115,35 @@ def test_rle_round_trip() -> None:
     rles = encode_rle(masks)
     assert all(isinstance(r["counts"], str) and r["size"] == [17, 23] for r in rles)
     np.testing.assert_array_equal(decode_rle(rles), masks)
+
+
+def test_crop_rle_equals_full_frame_rle() -> None:
+    """The service's crop-wise RLE encodes the same masks as pasting full frames."""
+    from service.api.rle import crop_to_rle, masks_to_rles
+    from service.perception.consistency import mask_iou
+    from service.perception.masks import paste_masks
+
+    rng = np.random.default_rng(1)
+    n = 30
+    x0, y0 = rng.uniform(-20, 300, n), rng.uniform(-20, 220, n)
+    boxes = np.stack([x0, y0, x0 + rng.uniform(0.3, 60, n), y0 + rng.uniform(0.3, 60, n)], 1)
+    boxes = boxes.astype(np.float32)
+    probs = rng.random((n, 28, 28)).astype(np.float32)
+    probs[0], probs[1] = 0.0, 1.0
+    for scale, h, w in [((2.0, 2.0), 480, 640), ((1.0, 1.0), 240, 320), ((1.37, 2.11), 329, 675)]:
+        full = paste_masks(boxes, probs, h, w, scale=scale)
+        rles, areas = masks_to_rles(boxes, probs, h, w, scale)
+        back = decode_rle(rles)
+        assert back.shape == full.shape
+        # equal up to float rounding at the 0.5 threshold (a pixel at most)
+        assert np.abs(back.sum((1, 2)) - full.sum((1, 2))).max() <= 2
+        np.testing.assert_array_equal(areas, back.sum((1, 2)))
+        both = full.sum((1, 2)) > 0
+        assert np.diag(mask_iou(full, rles))[both].min() > 0.97
+    edge = np.zeros((3, 4), bool)
+    edge[0, 0] = edge[2, 3] = True
+    rle = crop_to_rle(edge, 5, 7, 10, 12)
+    expect = np.zeros((10, 12), bool)
+    expect[5:8, 7:11] = edge
+    np.testing.assert_array_equal(decode_rle([rle])[0], expect)
+    assert crop_to_rle(np.zeros((0, 0), bool), 0, 0, 4, 4)["size"] == [4, 4]

@@ -18,9 +18,9 @@ import numpy as np
 
 from service.api.decode import decode_depth, decode_rgb, match_sizes
 from service.api.errors import UnprocessableInputError
+from service.api.rle import masks_to_rles
 from service.inference.session import ModelInfo, ModelOutput, OnnxModel, PassOutput
 from service.perception.consistency import MCScores, mc_scores
-from service.perception.masks import encode_rle, paste_masks
 from service.perception.preprocess import (
     DepthRange,
     DepthUnusableError,
@@ -163,9 +163,7 @@ def to_upload(
     boxes = (raw_boxes * np.array([sx, sy, sx, sy], np.float32)).astype(np.float32)
     np.clip(boxes[:, 0::2], 0, width, out=boxes[:, 0::2])
     np.clip(boxes[:, 1::2], 0, height, out=boxes[:, 1::2])
-    masks = paste_masks(raw_boxes, p.masks[keep], height, width, scale=scale)
-    rles = encode_rle(masks)
-    areas = masks.sum(axis=(1, 2), dtype=np.int64) if len(masks) else np.zeros(0, np.int64)
+    rles, areas = masks_to_rles(raw_boxes, p.masks[keep], height, width, scale)
     return Detections(boxes, p.scores[keep].astype(np.float32), rles, areas)
 
 

@@ -16,7 +16,7 @@ import numpy as np
 from service.perception.preprocess import DepthRange, invalid_depth_mask
 
 Status = Literal["ok", "missing", "failed"]
-_SAMPLE_PIXELS = 65_536
+_SAMPLE_PIXELS = 16_384
 _DEFAULT_RANGE = DepthRange()
 
 
@@ -53,7 +53,7 @@ class Health:
 
 def _subsample(a: np.ndarray) -> np.ndarray:
     h, w = a.shape[:2]
-    step = max(1, int(np.sqrt(h * w / _SAMPLE_PIXELS)))
+    step = max(1, round(np.sqrt(h * w / _SAMPLE_PIXELS)))
     return a[::step, ::step]
 
 

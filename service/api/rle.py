@@ -1,0 +1,66 @@
+"""Masks at upload resolution straight to COCO RLE, one box-sized crop at a time.
+
+Pasting every mask into a full [N, H, W] stack and RLE-encoding that costs ~25 ms for 50
+objects at 480x640 (mostly copying zeros). Here each mask is pasted (with the shared
+``paste_masks``) only into its box's pixel window and the run lengths are computed from that
+crop: the rest of the image is zeros, so the runs outside the window are known.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from pycocotools import mask as mask_utils
+
+from service.perception.masks import paste_masks
+
+
+def crop_to_rle(crop: np.ndarray, top: int, left: int, height: int, width: int) -> dict:
+    """COCO compressed RLE (counts str) of an HxW mask that is zero outside ``crop``."""
+    ch, cw = crop.shape
+    if ch == 0 or cw == 0 or not crop.any():
+        runs = [height * width]
+    else:
+        cols = np.zeros((cw, height), dtype=bool)  # the window's columns, full height
+        cols[:, top : top + ch] = crop.T
+        flat = cols.ravel()  # column-major (COCO) order
+        edges = np.flatnonzero(flat[1:] != flat[:-1]) + 1
+        lengths = np.diff(np.concatenate(([0], edges, [flat.size]))).tolist()
+        if flat[0]:
+            lengths.insert(0, 0)  # RLE counts start with a run of zeros
+        lengths[0] += left * height
+        after = (width - left - cw) * height
+        if len(lengths) % 2:  # last run is zeros: extend it
+            lengths[-1] += after
+        elif after:
+            lengths.append(after)
+        runs = lengths
+    rle = mask_utils.frPyObjects({"size": [height, width], "counts": runs}, height, width)
+    rle["counts"] = rle["counts"].decode("ascii")
+    rle["size"] = [height, width]
+    return rle
+
+
+def masks_to_rles(
+    boxes: np.ndarray,
+    masks: np.ndarray,
+    height: int,
+    width: int,
+    scale: tuple[float, float],
+) -> tuple[list[dict], np.ndarray]:
+    """Box-frame mask probabilities (boxes in model pixels) -> RLEs at HxW and mask areas."""
+    sy, sx = scale
+    rles, areas = [], np.zeros(len(boxes), np.int64)
+    for i, (box, prob) in enumerate(zip(boxes, masks, strict=True)):
+        # The same pixel window paste_masks fills for this box.
+        x0, y0 = math.floor(box[0] * sx), math.floor(box[1] * sy)
+        left, top = min(max(x0, 0), width), min(max(y0, 0), height)
+        right = min(max(math.ceil(box[2] * sx), left), width)
+        bottom = min(max(math.ceil(box[3] * sy), top), height)
+        shift = np.array([left / sx, top / sy, left / sx, top / sy], np.float64)
+        local = (box.astype(np.float64) - shift)[None]
+        crop = paste_masks(local, prob[None], bottom - top, right - left, scale=scale)[0]
+        areas[i] = int(crop.sum())
+        rles.append(crop_to_rle(crop, top, left, height, width))
+    return rles, areas

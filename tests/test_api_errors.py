@@ -1,0 +1,191 @@
+"""Every class of bad input answers a 4xx JSON error naming the problem: never 500, never hang."""
+
+from __future__ import annotations
+
+import struct
+import zlib
+
+import cv2
+import numpy as np
+import pytest
+from conftest import files_of, npy_bytes, png_bytes
+
+
+def assert_error(r, status: int, code: str) -> dict:
+    assert r.status_code == status, r.text
+    err = r.json()["error"]
+    assert err["code"] == code, err
+    assert err["message"]
+    return err
+
+
+def post(client, data: dict | None = None, **parts):
+    return client.post("/v1/segment", files=files_of(**parts), data=data or {})
+
+
+def png_claiming(width: int, height: int) -> bytes:
+    """A tiny PNG whose header claims a huge image (a decompression bomb's signature)."""
+    ihdr = struct.pack(">IIBBBBB", width, height, 8, 2, 0, 0, 0)
+    chunk = b"IHDR" + ihdr
+    out = b"\x89PNG\r\n\x1a\n" + struct.pack(">I", 13) + chunk
+    out += struct.pack(">I", zlib.crc32(chunk))
+    idat = zlib.compress(b"\x00" * 64)
+    out += (
+        struct.pack(">I", len(idat))
+        + b"IDAT"
+        + idat
+        + struct.pack(">I", zlib.crc32(b"IDAT" + idat))
+    )
+    return out + struct.pack(">I", 0) + b"IEND" + struct.pack(">I", zlib.crc32(b"IEND"))
+
+
+@pytest.mark.parametrize(
+    ("make", "status", "code"),
+    [
+        (lambda s, f: {"rgb": b"hello, not an image"}, 415, "rgb_unsupported_format"),
+        (lambda s, f: {"rgb": f["rgb"][: len(f["rgb"]) // 2]}, 400, "rgb_corrupt"),
+        (lambda s, f: {"rgb": f["rgb"][:20]}, 400, "rgb_corrupt"),
+        (lambda s, f: {"rgb": png_bytes(s[0].astype(np.uint16) * 257)}, 422, "rgb_wrong_bit_depth"),
+        (lambda s, f: {"rgb": png_bytes(s[0][:, :, 0])}, 422, "rgb_wrong_channels"),
+        (lambda s, f: {"rgb": b""}, 400, "rgb_empty"),
+        (lambda s, f: {"depth": b"%PDF-1.4 nope"}, 415, "depth_unsupported_format"),
+        (
+            lambda s, f: {"depth": png_bytes((s[1] // 8).astype(np.uint8))},
+            422,
+            "depth_wrong_bit_depth",
+        ),
+        (lambda s, f: {"depth": f["rgb"]}, 422, "depth_wrong_bit_depth"),
+        (lambda s, f: {"depth": f["depth"][:-100]}, 400, "depth_corrupt"),
+        (
+            lambda s, f: {"depth": npy_bytes(np.full((48, 64), np.nan, np.float32))},
+            422,
+            "depth_not_finite",
+        ),
+        (lambda s, f: {"depth": npy_bytes(-np.ones((48, 64), np.float32))}, 422, "depth_negative"),
+        (
+            lambda s, f: {"depth": npy_bytes(np.ones((2, 48, 64), np.float32))},
+            422,
+            "depth_wrong_channels",
+        ),
+        (
+            lambda s, f: {"depth": npy_bytes(np.ones((48, 64), np.int32))},
+            422,
+            "depth_wrong_bit_depth",
+        ),
+        (
+            lambda s, f: {"depth": npy_bytes(np.ones((48, 64), np.float32))[:-50]},
+            400,
+            "depth_corrupt",
+        ),
+        (
+            lambda s, f: {"rgb": f["rgb"], "depth": png_bytes(s[1][:, : s[1].shape[1] // 2])},
+            422,
+            "size_mismatch",
+        ),
+        (lambda s, f: {"rgb": png_claiming(100_000, 100_000)}, 413, "too_many_pixels"),
+    ],
+)
+def test_bad_upload(client, scene, scene_files, make, status, code) -> None:
+    assert_error(post(client, **make(scene, scene_files)), status, code)
+
+
+def test_neither_modality(client) -> None:
+    r = client.post("/v1/segment", files={"score_threshold": (None, "0.5")})
+    assert_error(r, 422, "no_modality")
+
+
+def test_unknown_field(client, scene_files) -> None:
+    err = assert_error(post(client, {"colour": "red"}, **scene_files), 422, "unknown_field")
+    assert "colour" in err["message"]
+
+
+def test_unknown_file_part(client, scene_files) -> None:
+    r = client.post(
+        "/v1/segment", files={**files_of(**scene_files), "ir": ("ir.png", b"x", "image/png")}
+    )
+    assert_error(r, 422, "unknown_field")
+
+
+def test_duplicate_part(client, scene_files) -> None:
+    r = client.post(
+        "/v1/segment",
+        files=[
+            ("rgb", ("a.png", scene_files["rgb"], "image/png")),
+            ("rgb", ("b.png", scene_files["rgb"], "image/png")),
+        ],
+    )
+    assert_error(r, 422, "duplicate_field")
+
+
+def test_file_given_as_text(client) -> None:
+    r = client.post("/v1/segment", files={"rgb": (None, "abc")})
+    assert_error(r, 422, "not_a_file")
+
+
+def test_urlencoded_form(client) -> None:
+    r = client.post("/v1/segment", data={"rgb": "abc"})
+    assert_error(r, 415, "expected_multipart")
+
+
+@pytest.mark.parametrize(
+    "data",
+    [
+        {"score_threshold": "high"},
+        {"mc_threshold": "1.5"},
+        {"depth_scale": "0"},
+        {"depth_scale": "nan"},
+        {"include_unimodal": "maybe"},
+    ],
+)
+def test_invalid_field_values(client, scene_files, data) -> None:
+    assert_error(post(client, data, **scene_files), 422, "invalid_field")
+
+
+def test_not_multipart(client, scene_files) -> None:
+    r = client.post(
+        "/v1/segment", content=scene_files["rgb"], headers={"content-type": "image/png"}
+    )
+    assert_error(r, 415, "expected_multipart")
+
+
+def test_malformed_multipart(client) -> None:
+    r = client.post(
+        "/v1/segment",
+        content=b"--x\r\nnonsense",
+        headers={"content-type": "multipart/form-data; boundary=x"},
+    )
+    assert r.status_code in (400, 422)
+    assert "error" in r.json()
+
+
+def test_upload_too_large(make_client, scene_files) -> None:
+    c = make_client(max_upload_bytes=4096)
+    assert_error(post(c, **scene_files), 413, "upload_too_large")
+
+
+def test_pixel_limit(make_client, scene_files) -> None:
+    c = make_client(max_pixels=10_000)
+    assert_error(post(c, **scene_files), 413, "too_many_pixels")
+
+
+def test_jpeg_truncated(client, scene) -> None:
+    _, jpg = cv2.imencode(".jpg", scene[0])
+    assert_error(post(client, rgb=jpg.tobytes()[:-2000]), 400, "rgb_corrupt")
+
+
+def test_nan_depth_accepted_as_holes_when_configured(make_client, scene, scene_files) -> None:
+    c = make_client(depth_nonfinite_as_invalid=True)
+    metres = scene[1].astype(np.float32) / 1000
+    metres[metres == 0] = np.nan
+    r = post(c, rgb=scene_files["rgb"], depth=npy_bytes(metres))
+    assert r.status_code == 200 and r.json()["mode"] == "fused"
+
+
+def test_timeout_is_504(make_client, scene_files) -> None:
+    c = make_client(request_timeout_s=0.001)
+    assert_error(post(c, **scene_files), 504, "timeout")
+
+
+def test_unknown_route_and_method(client) -> None:
+    assert_error(client.get("/v1/nope"), 404, "not_found")
+    assert_error(client.get("/v1/segment"), 405, "method_not_allowed")

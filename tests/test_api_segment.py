@@ -1,0 +1,226 @@
+"""POST /v1/segment and /v1/segment/overlay through the real app and the bundled model."""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+import pytest
+from conftest import files_of, npy_bytes, png_bytes
+
+from service.perception.consistency import box_consistency, mask_consistency
+from service.perception.masks import decode_rle
+
+
+def post(client, data: dict | None = None, **parts: bytes | None):
+    return client.post("/v1/segment", files=files_of(**parts), data=data or {})
+
+
+def test_fused_response_shape(client, scene, scene_files) -> None:
+    r = post(client, **scene_files)
+    assert r.status_code == 200, r.text
+    body = r.json()
+    h, w = scene[0].shape[:2]
+    assert body["mode"] == "fused"
+    assert body["image"] == {"width": w, "height": h}
+    assert body["health"]["rgb"]["status"] == body["health"]["depth"]["status"] == "ok"
+    assert body["model"]["name"] and body["model"]["version"]
+    assert set(body["thresholds"]) >= {"score", "mc_mask", "mc_box", "degraded_policy"}
+    assert r.headers["x-request-id"] == body["request_id"]
+    stages = {"decode", "health", "preprocess", "inference", "postprocess", "consistency", "encode"}
+    assert stages | {"total"} <= set(body["timings_ms"])
+    assert body["n_objects"] == len(body["objects"])
+    assert body["n_unsafe"] == sum(not o["pick_safe"] for o in body["objects"])
+    assert body["unimodal"] is None
+    for o in body["objects"]:
+        x0, y0, x1, y1 = o["box"]
+        assert 0 <= x0 <= x1 <= w and 0 <= y0 <= y1 <= h
+        assert o["score"] >= body["thresholds"]["score"]
+        assert o["mc"] is not None and 0 <= o["mc"]["mask"] <= 1
+        assert set(o["mc"]["box_per_modality"]) == {"rgb", "depth"}
+        assert o["pick_safe"] == (not o["reasons"])
+
+
+def test_rle_round_trip_at_upload_resolution(client, scene_files, scene) -> None:
+    body = post(client, **scene_files).json()
+    h, w = scene[0].shape[:2]
+    for o in body["objects"]:
+        assert o["mask"]["size"] == [h, w]
+        mask = decode_rle([o["mask"]])[0]
+        assert mask.shape == (h, w)
+        assert int(mask.sum()) == o["area"]
+
+
+def test_mc_matches_independent_computation(client, scene_files) -> None:
+    body = post(client, {"include_unimodal": "true"}, **scene_files).json()
+    objs, uni = body["objects"], body["unimodal"]
+    assert set(uni) == {"rgb", "depth"}
+    fused_boxes = np.array([o["box"] for o in objs], np.float64).reshape(-1, 4)
+    boxes = {m: np.array([d["box"] for d in uni[m]], np.float64).reshape(-1, 4) for m in uni}
+    masks = {m: [d["mask"] for d in uni[m]] for m in uni}
+    box_mc = box_consistency(fused_boxes, boxes)
+    mask_mc = mask_consistency([o["mask"] for o in objs], masks)
+    for k, o in enumerate(objs):
+        # boxes in the response are rounded to 0.01 px
+        assert o["mc"]["box"] == pytest.approx(box_mc.object_mc[k], abs=2e-3)
+        assert o["mc"]["mask"] == pytest.approx(mask_mc.object_mc[k], abs=1e-9)
+        for m in ("rgb", "depth"):
+            assert o["mc"]["mask_per_modality"][m] == pytest.approx(
+                mask_mc.per_modality[m][k], abs=1e-9
+            )
+    if objs:
+        assert body["image_mc"]["mask"] == pytest.approx(mask_mc.image_mc, abs=1e-9)
+        assert body["image_mc"]["mask_per_modality"]["depth"] == pytest.approx(
+            mask_mc.modality_mc["depth"], abs=1e-9
+        )
+    else:
+        assert body["image_mc"] is None
+
+
+@pytest.mark.parametrize(
+    ("parts", "mode", "missing"),
+    [(("rgb",), "rgb_only", "depth"), (("depth",), "depth_only", "rgb")],
+)
+def test_single_modality_is_degraded(client, scene_files, parts, mode, missing) -> None:
+    body = post(client, **{p: scene_files[p] for p in parts}).json()
+    assert body["mode"] == mode
+    assert body["image_mc"] is None
+    assert body["health"][missing] == {
+        "status": "missing",
+        "reason": "missing",
+        "detail": f"no {missing} image was uploaded",
+    }
+    for o in body["objects"]:
+        assert o["mc"] is None
+        assert not o["pick_safe"] and o["reasons"] == ["degraded_mode"]
+
+
+def test_degraded_score_policy(make_client, scene_files) -> None:
+    c = make_client(degraded_policy="score", degraded_score_threshold=0.0)
+    body = post(c, **{"rgb": scene_files["rgb"]}).json()
+    assert body["thresholds"]["degraded_policy"] == "score"
+    assert all(o["pick_safe"] for o in body["objects"])
+
+
+@pytest.mark.parametrize(
+    ("fault", "reason"),
+    [
+        (lambda rgb: np.zeros_like(rgb), "rgb_black"),
+        (lambda rgb: np.full_like(rgb, 255), "rgb_saturated"),
+        (lambda rgb: np.full_like(rgb, 90), "rgb_constant"),
+    ],
+)
+def test_rgb_fault_falls_back_to_depth(client, scene, scene_files, fault, reason) -> None:
+    r = post(client, rgb=png_bytes(fault(scene[0])), depth=scene_files["depth"])
+    body = r.json()
+    assert body["mode"] == "depth_only"
+    assert body["health"]["rgb"]["status"] == "failed"
+    assert body["health"]["rgb"]["reason"] == reason
+
+
+@pytest.mark.parametrize(
+    ("fault", "reason"),
+    [
+        (lambda d: np.zeros_like(d), "depth_empty"),
+        (
+            lambda d: np.where(np.arange(d.size).reshape(d.shape) % 20 == 0, d, 0),
+            "depth_mostly_invalid",
+        ),
+        (lambda d: np.full_like(d, 800), "depth_constant"),
+    ],
+)
+def test_depth_fault_falls_back_to_rgb(client, scene, scene_files, fault, reason) -> None:
+    depth = fault(scene[1]).astype(np.uint16)
+    body = post(client, rgb=scene_files["rgb"], depth=png_bytes(depth)).json()
+    assert body["mode"] == "rgb_only"
+    assert body["health"]["depth"]["reason"] == reason
+    assert all(o["reasons"] == ["degraded_mode"] for o in body["objects"])
+
+
+def test_both_faulty_is_422(client, scene) -> None:
+    r = post(
+        client, rgb=png_bytes(np.zeros_like(scene[0])), depth=png_bytes(np.zeros_like(scene[1]))
+    )
+    assert r.status_code == 422
+    err = r.json()["error"]
+    assert err["code"] == "no_usable_modality"
+    assert "rgb_black" in err["message"] and "depth_empty" in err["message"]
+
+
+def test_depth_formats_agree(client, scene, scene_files) -> None:
+    """16-bit PNG (mm), .npy float32 (m) and float TIFF (m) give the same result."""
+    metres = scene[1].astype(np.float32) / 1000.0
+    ok, tiff = cv2.imencode(".tiff", metres)
+    assert ok
+    results = [
+        post(client, rgb=scene_files["rgb"], depth=d).json()
+        for d in (scene_files["depth"], npy_bytes(metres), tiff.tobytes())
+    ]
+    assert all(r["mode"] == "fused" for r in results)
+    boxes = [[o["box"] for o in r["objects"]] for r in results]
+    assert boxes[0] == boxes[1] == boxes[2]
+
+
+def test_depth_scale_field(client, scene, scene_files) -> None:
+    centimetres = (scene[1] // 10).astype(np.uint16)
+    a = post(client, rgb=scene_files["rgb"], depth=scene_files["depth"]).json()
+    b = post(
+        client, {"depth_scale": "0.01"}, rgb=scene_files["rgb"], depth=png_bytes(centimetres)
+    ).json()
+    assert b["thresholds"]["depth_scale"] == 0.01
+    assert b["mode"] == "fused"
+    assert len(a["objects"]) == pytest.approx(len(b["objects"]), abs=2)
+
+
+def test_threshold_fields(client, scene_files) -> None:
+    body = post(
+        client,
+        {"score_threshold": "0.9", "mc_threshold": "1.0", "mc_box_threshold": "0"},
+        **scene_files,
+    ).json()
+    assert body["thresholds"]["score"] == 0.9
+    assert body["thresholds"]["mc_mask"] == 1.0
+    for o in body["objects"]:
+        assert o["score"] >= 0.9
+        if o["mc"]["mask"] < 1.0:
+            assert "mc_mask_below_threshold" in o["reasons"]
+        assert "mc_box_below_threshold" not in o["reasons"]
+
+
+def test_depth_same_aspect_ratio_is_resized(client, scene, scene_files) -> None:
+    h, w = scene[1].shape
+    half = cv2.resize(scene[1], (w // 2, h // 2), interpolation=cv2.INTER_NEAREST)
+    body = post(client, rgb=scene_files["rgb"], depth=png_bytes(half)).json()
+    assert body["mode"] == "fused"
+    assert body["image"] == {"width": w, "height": h}
+
+
+def test_upload_size_differs_from_model_size(client, scene) -> None:
+    """Boxes and masks come back in the pixels of the upload, whatever the model size."""
+    big = [cv2.resize(a, None, fx=1.5, fy=1.5, interpolation=cv2.INTER_NEAREST) for a in scene]
+    body = post(client, rgb=png_bytes(big[0]), depth=png_bytes(big[1])).json()
+    h, w = big[0].shape[:2]
+    assert body["image"] == {"width": w, "height": h}
+    for o in body["objects"]:
+        assert o["mask"]["size"] == [h, w]
+
+
+def test_jpeg_rgb(client, scene, scene_files) -> None:
+    ok, jpg = cv2.imencode(".jpg", cv2.cvtColor(scene[0], cv2.COLOR_RGB2BGR))
+    assert ok
+    r = client.post(
+        "/v1/segment",
+        files={
+            "rgb": ("rgb.jpg", jpg.tobytes(), "image/jpeg"),
+            "depth": ("d.png", scene_files["depth"], "image/png"),
+        },
+    )
+    assert r.status_code == 200 and r.json()["mode"] == "fused"
+
+
+def test_overlay_png(client, scene, scene_files) -> None:
+    r = client.post("/v1/segment/overlay", files=files_of(**scene_files))
+    assert r.status_code == 200
+    assert r.headers["content-type"] == "image/png"
+    assert r.headers["x-mmrnet-mode"] == "fused"
+    img = cv2.imdecode(np.frombuffer(r.content, np.uint8), cv2.IMREAD_COLOR)
+    assert img.shape == scene[0].shape
