@@ -1,12 +1,21 @@
-"""Fixtures for the operations tests (docker/, scripts/, dashboard/)."""
+"""Fixtures for the operations tests (docker/, scripts/, dashboard/).
+
+``live_service`` starts the real service (``python -m service.cli serve``) on a free loopback
+port with the bundled model (or ``MMRNET_TEST_MODEL``); it skips, like the API tests, when the
+model has not been exported yet. Everything binds to 127.0.0.1 and every wait is bounded.
+"""
 
 from __future__ import annotations
 
 import shutil
+import subprocess
+import sys
+from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
 from ops_helpers import REPO
+from ops_live import SAMPLE_DIR, LiveService, Sample, free_port, service_env, stop, wait_until_ok
 
 
 @pytest.fixture(scope="session")
@@ -20,3 +29,42 @@ def promtool() -> str:
     if path is None:
         pytest.skip("promtool not installed (apt-get install -y prometheus)")
     return path
+
+
+@pytest.fixture(scope="session")
+def sample(scene_files: dict[str, bytes], tmp_path_factory: pytest.TempPathFactory) -> Sample:
+    """tests/data/sample/{rgb,depth}.png, or the shared synthetic scene written to disk."""
+    rgb, depth = SAMPLE_DIR / "rgb.png", SAMPLE_DIR / "depth.png"
+    if rgb.is_file() and depth.is_file():
+        return Sample(rgb, depth)
+    out = tmp_path_factory.mktemp("sample")
+    (out / "rgb.png").write_bytes(scene_files["rgb"])
+    (out / "depth.png").write_bytes(scene_files["depth"])
+    return Sample(out / "rgb.png", out / "depth.png")
+
+
+@pytest.fixture(scope="session")
+def live_service(
+    model_path: Path, tmp_path_factory: pytest.TempPathFactory
+) -> Iterator[LiveService]:
+    """The real service as a subprocess on a free loopback port (one for the whole session)."""
+    port = free_port()
+    log = tmp_path_factory.mktemp("service") / "service.log"
+    with log.open("wb") as out:
+        proc = subprocess.Popen(
+            [sys.executable, "-m", "service.cli", "serve", "--model", str(model_path),
+             "--host", "127.0.0.1", "--port", str(port)],
+            cwd=REPO, env=service_env(), stdout=out, stderr=subprocess.STDOUT,
+        )
+    url = f"http://127.0.0.1:{port}"
+    try:
+        wait_until_ok(f"{url}/readyz", timeout_s=180, proc=proc)
+    except (RuntimeError, TimeoutError) as exc:
+        stop(proc)
+        pytest.fail(f"service did not start: {exc}\n{log.read_text(errors='replace')[-3000:]}")
+    try:
+        yield LiveService(url, port, log)
+    finally:
+        stop(proc)
+
+

@@ -1,0 +1,114 @@
+"""The reliability dashboard in a real headless Chromium (Debian's, driven by Playwright)
+against the real running service: no console errors, a posted request appears in the gallery,
+the charts update, its detail and gate heatmaps render; screenshot in test-artifacts/."""
+
+from __future__ import annotations
+
+import shutil
+import uuid
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import pytest
+from ops_live import LiveService, Sample, post_segment
+
+REPO = Path(__file__).resolve().parents[2]
+ARTIFACTS = REPO / "test-artifacts"
+CHROMIUM_ARGS = [
+    "--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
+    "--disable-background-networking", "--disable-component-update", "--disable-sync",
+]
+
+
+def chromium_path() -> str | None:
+    for name in ("chromium", "chromium-browser"):
+        if path := shutil.which(name):
+            return path
+    return None
+
+
+@pytest.fixture(scope="module")
+def browser() -> Iterator[Any]:
+    sync_api = pytest.importorskip("playwright.sync_api", reason="pip install playwright")
+    executable = chromium_path()
+    if executable is None:
+        pytest.skip("chromium not installed (apt-get install -y chromium)")
+    with sync_api.sync_playwright() as p:
+        browser = p.chromium.launch(executable_path=executable, args=CHROMIUM_ARGS, timeout=60_000)
+        try:
+            yield browser
+        finally:
+            browser.close()
+
+
+def _dataset_length(page: Any, chart: str, index: int = 0) -> int:
+    return int(page.evaluate(
+        f"window.mmrnetDashboard.charts.{chart}.data.datasets[{index}].data.length"))
+
+
+def test_dashboard_live(browser: Any, live_service: LiveService, sample: Sample) -> None:
+    post_segment(live_service.url, sample)  # something in the window before the page opens
+    page = browser.new_page(viewport={"width": 1400, "height": 1000})
+    problems: list[str] = []
+    page.on("console", lambda m: problems.append(f"console.{m.type}: {m.text}")
+            if m.type in ("error", "warning") else None)
+    page.on("pageerror", lambda exc: problems.append(f"page error: {exc}"))
+    page.on("requestfailed", lambda r: problems.append(f"request failed: {r.url}"))
+    page.on("request", lambda r: problems.append(f"off-service request: {r.url}")
+            if not r.url.startswith((live_service.url, "data:", "blob:")) else None)
+    page.on("response", lambda r: problems.append(f"HTTP {r.status}: {r.url}")
+            if r.status >= 400 else None)
+
+    page.goto(f"{live_service.url}/dashboard", wait_until="load", timeout=30_000)
+    page.wait_for_selector("[data-testid=gallery-card]", timeout=20_000)
+    page.wait_for_function("window.mmrnetDashboard.state.polls >= 1", timeout=20_000)
+    assert page.locator("#status").inner_text() == "live"
+    # vendored charting library, not a CDN
+    assert page.evaluate("typeof window.Chart") == "function"
+    points_before = _dataset_length(page, "latency")
+
+    request_id = f"ops-{uuid.uuid4().hex[:12]}"
+    body = post_segment(live_service.url, sample, request_id=request_id)
+    assert body["request_id"] == request_id
+    card = page.locator(f'[data-testid=gallery-card][data-id="{request_id}"]')
+    card.wait_for(timeout=20_000)  # the dashboard polls every 2 s
+    assert _dataset_length(page, "latency") > points_before  # the charts updated
+    assert _dataset_length(page, "mc") == _dataset_length(page, "latency")
+    page.wait_for_function(  # its overlay thumbnail loaded
+        f"""document.querySelector('[data-id="{request_id}"] img')?.naturalWidth > 0""",
+        timeout=20_000)
+
+    card.click()
+    page.wait_for_function(
+        f"document.getElementById('detail-id').textContent === '{request_id}'", timeout=20_000)
+    rows = page.locator("[data-testid=object-row]")
+    assert rows.count() == body["n_objects"]
+    unsafe_rows = page.locator("[data-testid=object-row].row-unsafe")
+    assert unsafe_rows.count() == body["n_unsafe"]
+    if body["n_unsafe"]:
+        assert unsafe_rows.first.locator("td.why li").count() >= 1  # says why
+    detail_gates = page.evaluate(
+        "window.mmrnetDashboard.state.detail && window.mmrnetDashboard.state.detail.gate_weights")
+    if detail_gates is not None:
+        h, w = len(detail_gates[0]), len(detail_gates[0][0])
+        assert _dataset_length(page, "rgb") == h * w
+        assert _dataset_length(page, "depth") == h * w
+    health = page.locator("[data-testid=health] .sensor")
+    assert health.count() == 2
+    assert page.locator("[data-testid=kpi-count]").inner_text() != "–"
+
+    ARTIFACTS.mkdir(exist_ok=True)
+    page.screenshot(path=str(ARTIFACTS / "dashboard.png"), full_page=True)
+    page.close()
+    assert problems == []
+
+
+def test_dashboard_static_assets_are_served(live_service: LiveService) -> None:
+    from ops_live import http_get
+
+    for path in ("/dashboard", "/dashboard/static/app.js", "/dashboard/static/style.css",
+                 "/dashboard/static/vendor/chart.umd.min.js",
+                 "/dashboard/static/vendor/chartjs-chart-matrix.min.js"):
+        status, body = http_get(f"{live_service.url}{path}")
+        assert status == 200 and body, path
