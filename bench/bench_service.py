@@ -1,0 +1,209 @@
+"""Service benchmarks, measured side by side in one run on this machine.
+
+1. Service overhead (decode, health, preprocess, mask paste + RLE, MC, JSON) as a share of
+   model time, for a 480x640 upload (goal <= 10%).
+2. MC computation (box + mask, two modalities) at 50 fused objects.
+3. Requests/s at saturation through real HTTP (uvicorn, one worker) vs the raw model's rate.
+
+    .venv/bin/python bench/bench_service.py [--model models/mmrnet_default.onnx] [--seconds 15]
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import statistics
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+REPO = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(REPO))
+
+from service.api.handler import segment_view  # noqa: E402
+from service.api.pipeline import SegmentParams, run_segment  # noqa: E402
+from service.api.rle import masks_to_rles  # noqa: E402
+from service.api.schemas import SegmentResponse  # noqa: E402
+from service.inference.session import OnnxModel  # noqa: E402
+from service.perception.consistency import mc_scores  # noqa: E402
+from service.settings import Settings  # noqa: E402
+
+
+def load_scene(height: int, width: int) -> tuple[bytes, bytes]:
+    """The repo's sample scene resized to ``height`` x ``width``, as PNG bytes."""
+    d = REPO / "tests" / "data" / "sample"
+    rgb = cv2.imread(str(d / "rgb.png"), cv2.IMREAD_COLOR)
+    depth = cv2.imread(str(d / "depth.png"), cv2.IMREAD_UNCHANGED)
+    rgb = cv2.resize(rgb, (width, height), interpolation=cv2.INTER_LINEAR)
+    depth = cv2.resize(depth, (width, height), interpolation=cv2.INTER_NEAREST)
+    return cv2.imencode(".png", rgb)[1].tobytes(), cv2.imencode(".png", depth)[1].tobytes()
+
+
+def bench_overhead(model: OnnxModel, settings: Settings, reps: int) -> dict[str, float]:
+    rgb, depth = load_scene(480, 640)
+    params = SegmentParams(model.info.score_threshold, 0.5, 0.5, None, False)
+    rows = []
+    for i in range(reps + 1):
+        t0 = time.perf_counter()
+        result = run_segment(model, settings, params, rgb, depth, "bench")
+        t1 = time.perf_counter()
+        view = segment_view(result)
+        t2 = time.perf_counter()
+        SegmentResponse.model_validate({**view, "timings_ms": {}}).model_dump_json()
+        t3 = time.perf_counter()
+        if i:  # the first run warms caches
+            rows.append({**result.timings, "encode": t2 - t1, "json": t3 - t2, "total": t3 - t0})
+        n_objects = len(result.objects)
+    med = {k: statistics.median(r[k] for r in rows) for k in rows[0]}
+    med["overhead"] = med["total"] - med["inference"]
+    med["n_objects"] = n_objects
+    return med
+
+
+def bench_mc(n: int, reps: int) -> tuple[float, float]:
+    """Median ms of (paste + RLE of 3 x n masks at 480x640) and of the MC score itself."""
+    rng = np.random.default_rng(0)
+
+    def dets() -> tuple[np.ndarray, np.ndarray]:
+        x0, y0 = rng.uniform(0, 280, n), rng.uniform(0, 200, n)
+        boxes = np.stack([x0, y0, x0 + rng.uniform(15, 40, n), y0 + rng.uniform(15, 40, n)], 1)
+        return boxes.astype(np.float32), rng.random((n, 28, 28)).astype(np.float32)
+
+    sets = [dets() for _ in range(3)]
+    encode, score = [], []
+    for _ in range(reps):
+        t0 = time.perf_counter()
+        out = [(b * 2, masks_to_rles(b, m, 480, 640, (2.0, 2.0))[0]) for b, m in sets]
+        t1 = time.perf_counter()
+        mc_scores(out[0][0], out[0][1], {"rgb": out[1], "depth": out[2]})
+        t2 = time.perf_counter()
+        encode.append(t1 - t0)
+        score.append(t2 - t1)
+    return statistics.median(encode) * 1e3, statistics.median(score) * 1e3
+
+
+def raw_model_rate(model: OnnxModel, seconds: float) -> float:
+    h, w = model.info.input_height, model.info.input_width
+    rng = np.random.default_rng(0)
+    rgb = rng.standard_normal((3, h, w), dtype=np.float32)
+    depth = rng.random((h, w), dtype=np.float32)
+    n, t0 = 0, time.perf_counter()
+    while time.perf_counter() - t0 < seconds:
+        model.run(rgb, depth, (1.0, 1.0))
+        n += 1
+    return n / (time.perf_counter() - t0)
+
+
+def http_rate(model_path: Path, seconds: float, clients: int, threads: int) -> tuple[float, dict]:
+    """Requests/s of POST /v1/segment (480x640) at saturation, through uvicorn on localhost."""
+    import httpx
+
+    port = 18765
+    env = {
+        **os.environ,
+        "MMRNET_MODEL_PATH": str(model_path),
+        "MMRNET_PORT": str(port),
+        "MMRNET_HOST": "127.0.0.1",
+        "MMRNET_INTRA_OP_THREADS": str(threads),
+        "MMRNET_MAX_QUEUE": str(clients * 2),
+        "MMRNET_LOG_LEVEL": "warning",
+    }
+    proc = subprocess.Popen([sys.executable, "-m", "service.cli", "serve"], cwd=REPO, env=env)
+    base = f"http://127.0.0.1:{port}"
+    try:
+        deadline = time.time() + 120
+        while time.time() < deadline:
+            try:
+                if httpx.get(base + "/readyz", timeout=1).status_code == 200:
+                    break
+            except httpx.HTTPError:
+                pass
+            time.sleep(0.5)
+        else:
+            raise RuntimeError("service did not become ready")
+        rgb, depth = load_scene(480, 640)
+        files = {"rgb": ("rgb.png", rgb), "depth": ("depth.png", depth)}
+        codes: dict[int, int] = {}
+        lock = threading.Lock()
+        stop = time.perf_counter() + seconds
+
+        def worker() -> None:
+            with httpx.Client(base_url=base, timeout=30) as c:
+                while time.perf_counter() < stop:
+                    code = c.post("/v1/segment", files=files).status_code
+                    with lock:
+                        codes[code] = codes.get(code, 0) + 1
+
+        t0 = time.perf_counter()
+        ts = [threading.Thread(target=worker) for _ in range(clients)]
+        for t in ts:
+            t.start()
+        for t in ts:
+            t.join()
+        elapsed = time.perf_counter() - t0
+        return codes.get(200, 0) / elapsed, codes
+    finally:
+        proc.terminate()
+        proc.wait(timeout=30)
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--model", type=Path, default=REPO / "models" / "mmrnet_default.onnx")
+    ap.add_argument("--threads", type=int, default=2, help="onnxruntime intra-op threads")
+    ap.add_argument("--reps", type=int, default=10)
+    ap.add_argument("--seconds", type=float, default=15.0, help="per throughput measurement")
+    ap.add_argument("--clients", type=int, default=4)
+    args = ap.parse_args()
+
+    settings = Settings(model_path=args.model, intra_op_threads=args.threads)
+    model = OnnxModel(args.model, intra_op_threads=args.threads)
+    model.warmup(2)
+    info = model.info
+    print(
+        f"model {info.name} {info.version} ({info.variant}), input {info.input_width}x"
+        f"{info.input_height}, {args.threads} intra-op threads, {os.cpu_count()} CPUs"
+    )
+
+    o = bench_overhead(model, settings, args.reps)
+    print(f"\n[1] 480x640 request, {o['n_objects']} objects, median of {args.reps} (ms):")
+    for k in (
+        "decode",
+        "health",
+        "preprocess",
+        "inference",
+        "postprocess",
+        "consistency",
+        "encode",
+        "json",
+        "total",
+    ):
+        print(f"    {k:12s} {o[k] * 1e3:8.2f}")
+    print(
+        f"    service overhead {o['overhead'] * 1e3:.2f} ms = "
+        f"{o['overhead'] / o['inference']:.1%} of model time (goal <= 10%)"
+    )
+
+    enc, mc = bench_mc(50, args.reps)
+    print(
+        f"\n[2] 50 fused objects + 50 per modality at 480x640: mask paste + RLE of all three "
+        f"passes {enc:.2f} ms; MC score (box + mask) {mc:.2f} ms"
+    )
+
+    raw = raw_model_rate(model, args.seconds)
+    del model  # free the cores for the server
+    rps, codes = http_rate(args.model, args.seconds, args.clients, args.threads)
+    print(f"\n[3] saturation, {args.clients} clients, one uvicorn worker, max_concurrency 1:")
+    print(f"    raw model      {raw:6.2f} runs/s")
+    print(f"    HTTP service   {rps:6.2f} requests/s (codes {codes})")
+    print(f"    ratio          {rps / raw:.2f} of the raw model rate")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
