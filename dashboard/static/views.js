@@ -117,9 +117,10 @@ export function renderGallery(requests, selectedId, cache, overlayUrl, onSelect)
   }
 }
 
-function mcCell(value) {
-  return el("td", { class: value !== null && value !== undefined && value < 0.5 ? "low" : "" },
-    fmtNumber(value));
+/** A table cell with an MC score, highlighted when below the request's threshold. */
+function mcCell(value, threshold) {
+  const low = value !== null && value !== undefined && threshold !== undefined && value < threshold;
+  return el("td", { class: low ? "low" : "" }, fmtNumber(value));
 }
 
 /** The selected request: overlay, meta, objects table. Returns its gate weights (or null). */
@@ -148,6 +149,8 @@ export function renderDetail(detail, overlaySrc) {
 
   const body = $("objects-body");
   body.replaceChildren();
+  const tb = detail.thresholds?.mc_box;
+  const tm = detail.thresholds?.mc_mask;
   for (const o of detail.objects) {
     const mc = o.mc || {};
     const why = o.reasons.length
@@ -155,8 +158,10 @@ export function renderDetail(detail, overlaySrc) {
       : "";
     body.append(el("tr", { class: o.pick_safe ? "" : "row-unsafe", "data-testid": "object-row" },
       el("td", {}, `${o.id}`), el("td", {}, fmtNumber(o.score)),
-      mcCell(mc.box), mcCell(mc.box_per_modality?.rgb), mcCell(mc.box_per_modality?.depth),
-      mcCell(mc.mask), mcCell(mc.mask_per_modality?.rgb), mcCell(mc.mask_per_modality?.depth),
+      mcCell(mc.box, tb), mcCell(mc.box_per_modality?.rgb, tb),
+      mcCell(mc.box_per_modality?.depth, tb),
+      mcCell(mc.mask, tm), mcCell(mc.mask_per_modality?.rgb, tm),
+      mcCell(mc.mask_per_modality?.depth, tm),
       el("td", {}, o.pick_safe ? "safe" : "UNSAFE"), el("td", { class: "why" }, why)));
   }
   if (detail.objects.length === 0) {
