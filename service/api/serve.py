@@ -35,6 +35,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    import logging
+
     import uvicorn
 
     from service.settings import Settings
@@ -54,6 +56,10 @@ def run(args: argparse.Namespace) -> int:
     for key, value in overrides.items():
         os.environ[f"MMRNET_{key.upper()}"] = str(value)
     settings = Settings()
+    # The service's own loggers (model load, errors) in uvicorn's style.
+    logging.basicConfig(
+        level=settings.log_level.upper(), format="%(levelname)s:     %(name)s: %(message)s"
+    )
     if not settings.model_path.is_file():
         print(
             f"mmrnet serve: model file not found: {settings.model_path} "
