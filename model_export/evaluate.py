@@ -11,7 +11,6 @@ import argparse
 import contextlib
 import io
 import json
-import sys
 from collections import defaultdict
 from dataclasses import dataclass
 from pathlib import Path
@@ -285,7 +284,7 @@ def run(args: argparse.Namespace) -> int:
         (args.out / f"detections_{root.name}.json").write_text(json.dumps(ev.detections))
     report = {
         "model": source,
-        "command": " ".join(["mmrnet", *sys.argv[1:]]),
+        "command": args.command_line,
         "score_threshold": args.score_threshold,
         "splits": {name: ev.summary() for name, ev in splits.items()},
     }

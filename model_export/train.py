@@ -94,6 +94,7 @@ def run(args: argparse.Namespace) -> int:
         resume=args.resume,
         limit=args.limit,
         time_budget_s=args.time_budget * 60 if args.time_budget else None,
+        command=args.command_line,
     )
     Trainer(settings).fit()
     return 0

@@ -6,7 +6,6 @@ import json
 import math
 import os
 import random
-import sys
 import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -49,6 +48,7 @@ class TrainSettings:
     resume: bool
     limit: int | None
     time_budget_s: float | None
+    command: str
 
 
 def collate(
@@ -245,7 +245,7 @@ class Trainer:
         if self.rank != 0:
             return
         info = {
-            "command": " ".join(["mmrnet", *sys.argv[1:]]),
+            "command": self.s.command,
             "data": {
                 "train": dataset_info(self.s.data),
                 "val": dataset_info(self.s.val) if self.s.val else None,

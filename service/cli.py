@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import shlex
 import sys
 from collections.abc import Sequence
 
@@ -52,7 +53,10 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
     args = build_parser().parse_args(argv)
+    # Recorded in run logs and model cards, so every artifact names the command that made it.
+    args.command_line = shlex.join(["mmrnet", *argv])
     try:
         return int(args._run(args) or 0)
     except KeyboardInterrupt:

@@ -1,0 +1,81 @@
+"""The model: soft-gate semantics, modality presence, and one training step per variant."""
+
+from __future__ import annotations
+
+from collections import OrderedDict
+
+import pytest
+
+torch = pytest.importorskip("torch")
+
+from model_export.model import ModelConfig, build_model  # noqa: E402
+from model_export.model.fusion import SoftGateFusion  # noqa: E402
+
+
+def features(batch: int, channels: list[int], seed: int) -> OrderedDict:
+    g = torch.Generator().manual_seed(seed)
+    return OrderedDict(
+        (str(i), torch.randn(batch, c, 8 >> i, 8 >> i, generator=g)) for i, c in enumerate(channels)
+    )
+
+
+def test_gate_weights_are_a_softmax_over_modalities() -> None:
+    gate = SoftGateFusion([4, 6])
+    f = [features(2, [4, 6], 0), features(2, [4, 6], 1)]
+    _, weights = gate(f, torch.ones(2, 2))
+    for w in weights.values():
+        assert torch.allclose(w.sum(dim=1), torch.ones_like(w[:, 0]))
+        assert (w > 0).all() and (w < 1).all()
+
+
+@pytest.mark.parametrize("present", [0, 1])
+def test_unimodal_pass_gives_the_present_modality_weight_exactly_one(present: int) -> None:
+    gate = SoftGateFusion([4, 6])
+    f = [features(1, [4, 6], 0), features(1, [4, 6], 1)]
+    presence = torch.zeros(1, 2)
+    presence[0, present] = 1.0
+    fused, weights = gate(f, presence)
+    for name, w in weights.items():
+        assert torch.equal(w[:, present], torch.ones_like(w[:, present]))
+        assert torch.equal(w[:, 1 - present], torch.zeros_like(w[:, present]))
+        c = f[0][name].shape[1]
+        # The fused features are the present modality's features, unscaled, next to zeros.
+        kept = fused[name][:, present * c : (present + 1) * c]
+        assert torch.equal(kept, f[present][name])
+
+
+def test_absent_modality_features_are_zero_and_its_input_is_ignored() -> None:
+    model = build_model(ModelConfig(input_height=64, input_width=96)).eval()
+    rgb, depth = torch.randn(1, 3, 64, 96), torch.rand(1, 1, 64, 96)
+    rgb_only = torch.tensor([[1.0, 0.0]])
+    with torch.no_grad():
+        a = model.extract(rgb, depth, rgb_only)
+        b = model.extract(rgb, torch.rand(1, 1, 64, 96), rgb_only)
+    for name in a[1]:
+        assert not a[1][name].any()
+        assert torch.equal(a[0][name], b[0][name])
+
+
+@pytest.mark.parametrize("variant", ["rgb", "depth", "concat", "gated"])
+def test_every_variant_trains_a_step_with_finite_losses(variant: str) -> None:
+    torch.manual_seed(0)
+    model = build_model(ModelConfig(variant=variant, input_height=64, input_width=96)).train()
+    masks = torch.zeros(2, 64, 96, dtype=torch.uint8)
+    masks[0, 10:30, 10:40] = 1
+    masks[1, 30:60, 50:90] = 1
+    targets = [
+        {
+            "boxes": torch.tensor([[10.0, 10, 40, 30], [50, 30, 90, 60]]),
+            "labels": torch.ones(2, dtype=torch.int64),
+            "masks": masks,
+        }
+    ]
+    _, losses = model(
+        torch.randn(1, 3, 64, 96), torch.rand(1, 1, 64, 96), torch.ones(1, 2), targets
+    )
+    assert set(losses) >= {"loss_objectness", "loss_classifier", "loss_mask"}
+    total = sum(losses.values())
+    assert torch.isfinite(total)
+    total.backward()
+    grads = [p.grad for p in model.parameters() if p.grad is not None]
+    assert grads and all(torch.isfinite(g).all() for g in grads)

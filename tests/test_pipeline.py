@@ -1,0 +1,126 @@
+"""sim -> train -> export -> eval through the real CLI, and ONNX parity with eager torch.
+
+Everything runs on tiny generated scenes on the CPU: this is the path CI exercises.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+torch = pytest.importorskip("torch")
+pytest.importorskip("pybullet")
+
+from model_export.data.dataset import BinPickingDataset  # noqa: E402
+from model_export.evaluate import CONDITION_PRESENCE  # noqa: E402
+from model_export.export import export_onnx  # noqa: E402
+from model_export.predict import OnnxPredictor, TorchPredictor  # noqa: E402
+from model_export.training import load_checkpoint  # noqa: E402
+from service.cli import main  # noqa: E402
+
+SIZE = "96x128"
+MARGIN = 0.31  # the model's score threshold (0.3) plus a margin
+
+
+@pytest.fixture(scope="module")
+def trained(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
+    root = tmp_path_factory.mktemp("pipeline")
+    data = root / "train"
+    assert main(["sim", "--out", str(data), "--split", "train", "--scenes", "4", "--seed", "3",
+                 "--size", SIZE, "--workers", "1"]) == 0  # fmt: skip
+    run = root / "run"
+    assert main(["train", "--data", str(data), "--val", str(data), "--out", str(run),
+                 "--profile", "tiny", "--size", SIZE, "--seed", "0"]) == 0  # fmt: skip
+    onnx = root / "model.onnx"
+    assert main(["export", "--checkpoint", str(run / "last.pt"), "--out", str(onnx)]) == 0
+    return {"data": data, "run": run, "onnx": onnx, "root": root}
+
+
+def test_training_writes_checkpoint_metrics_and_curves(trained: dict[str, Path]) -> None:
+    run = trained["run"]
+    records = [json.loads(line) for line in (run / "metrics.jsonl").read_text().splitlines()]
+    steps = [r for r in records if "loss" in r]
+    assert [r["step"] for r in steps] == list(range(1, 7))
+    assert all(np.isfinite(r["loss"]) for r in steps)
+    # Dynamic ensemble draws conditions; with the fixed seed all three appear in 6 steps.
+    assert {r["condition"] for r in steps} == {"both", "rgb_only", "depth_only"}
+    assert any("val" in r for r in records)
+    assert (run / "curves.png").stat().st_size > 0
+    info = json.loads((run / "run.json").read_text())
+    assert info["command"].startswith("mmrnet train")
+
+
+def test_resume_continues_from_the_checkpoint(trained: dict[str, Path]) -> None:
+    run = trained["run"]
+    assert main(["train", "--data", str(trained["data"]), "--out", str(run), "--profile", "tiny",
+                 "--size", SIZE, "--steps", "8", "--resume"]) == 0  # fmt: skip
+    _, meta = load_checkpoint(run / "last.pt")
+    assert meta["step"] == 8
+
+
+def test_export_writes_card_and_metadata(trained: dict[str, Path]) -> None:
+    card = json.loads(trained["onnx"].with_suffix(".json").read_text())
+    assert card["variant"] == "gated" and card["passes"] == ["fused", "rgb", "depth"]
+    assert card["training"]["command"].startswith("mmrnet train")
+    predictor = OnnxPredictor(trained["onnx"])
+    meta = predictor.session.get_modelmeta().custom_metadata_map
+    assert (meta["input_height"], meta["input_width"]) == ("96", "128")
+
+
+@pytest.mark.parametrize("condition", list(CONDITION_PRESENCE))
+def test_onnx_matches_eager_torch_on_generated_scenes(
+    trained: dict[str, Path], condition: str
+) -> None:
+    model, _ = load_checkpoint(trained["run"] / "last.pt")
+    eager, onnx = TorchPredictor(model), OnnxPredictor(trained["onnx"])
+    dataset = BinPickingDataset(trained["data"], (96, 128))
+    presence = CONDITION_PRESENCE[condition]
+    compared = 0
+    for i in range(len(dataset)):
+        s = dataset[i]
+        a, b = eager(s.rgb, s.depth, presence), onnx(s.rgb, s.depth, presence)
+        for name, det in a.passes.items():
+            other = b.passes[name]
+            # Scores within float noise of the 0.3 threshold may fall either side of it.
+            x, y = det.scores > MARGIN, other.scores > MARGIN
+            assert x.sum() == y.sum()
+            # GroupNorm exports as InstanceNormalization; its float32 rounding differs from
+            # eager torch by ~1e-4 relative, a few hundredths of a pixel on a box.
+            np.testing.assert_allclose(det.boxes[x], other.boxes[y], atol=0.05)
+            np.testing.assert_allclose(det.scores[x], other.scores[y], atol=2e-3)
+            np.testing.assert_allclose(det.masks[x], other.masks[y], atol=1e-2)
+            compared += int(x.sum())
+        np.testing.assert_allclose(a.gate_weights, b.gate_weights, atol=2e-3)
+    assert compared > 0  # an untrained model still returns detections at threshold 0.3
+
+
+def test_onnx_handles_an_image_without_detections(trained: dict[str, Path]) -> None:
+    model, _ = load_checkpoint(trained["run"] / "last.pt")
+    model.roi_heads.score_thresh = 1.01  # nothing can pass: every pass returns zero objects
+    path = trained["root"] / "empty.onnx"
+    export_onnx(model, path, ("fused", "rgb", "depth"), "empty", "0")
+    out = OnnxPredictor(path)(
+        np.zeros((3, 96, 128), np.float32),
+        np.zeros((1, 96, 128), np.float32),
+        np.ones(2, np.float32),
+    )
+    for det in out.passes.values():
+        assert det.boxes.shape == (0, 4) and det.masks.shape == (0, 28, 28)
+    assert out.gate_weights.shape == (2, 12, 16)
+
+
+def test_eval_writes_report_and_updates_the_card(trained: dict[str, Path]) -> None:
+    out = trained["root"] / "eval"
+    card = trained["onnx"].with_suffix(".json")
+    assert main(["eval", "--onnx", str(trained["onnx"]), "--data", str(trained["data"]),
+                 "--out", str(out), "--card", str(card), "--score-threshold", "0.3"]) == 0  # fmt: skip
+    report = json.loads((out / "eval.json").read_text())
+    split = report["splits"]["train"]
+    assert set(split["ap"]) == {"both", "rgb_off", "depth_off"}
+    assert 0.0 <= split["ap"]["both"]["mask_ap"] <= 100.0
+    assert (out / "eval.png").stat().st_size > 0
+    assert json.loads(card.read_text())["evaluation"]["splits"]["train"]["num_scenes"] == 4
+    assert "## Evaluation" in card.with_suffix(".md").read_text()
