@@ -115,8 +115,8 @@ def test_onnx_handles_an_image_without_detections(trained: dict[str, Path]) -> N
 def test_eval_writes_report_and_updates_the_card(trained: dict[str, Path]) -> None:
     out = trained["root"] / "eval"
     card = trained["onnx"].with_suffix(".json")
-    assert main(["eval", "--onnx", str(trained["onnx"]), "--data", str(trained["data"]),
-                 "--out", str(out), "--card", str(card), "--score-threshold", "0.3"]) == 0  # fmt: skip
+    args = ["--onnx", str(trained["onnx"]), "--data", str(trained["data"]), "--out", str(out)]
+    assert main(["eval", *args, "--card", str(card), "--score-threshold", "0.3"]) == 0
     report = json.loads((out / "eval.json").read_text())
     split = report["splits"]["train"]
     assert set(split["ap"]) == {"both", "rgb_off", "depth_off"}
