@@ -29,6 +29,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument("--name", help="model name (default: the output file's stem)")
     parser.add_argument("--version", default="0.1.0", help="model version")
+    parser.add_argument(
+        "--verify",
+        type=Path,
+        metavar="DATA",
+        help="compare onnxruntime with eager torch on scenes of this split; record it in the card",
+    )
+    parser.add_argument("--verify-scenes", type=int, default=5, help="scenes used by --verify")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -42,6 +49,9 @@ def run(args: argparse.Namespace) -> int:
     card_path = args.out.with_suffix(".json")
     if card_path.exists():  # keep evaluation results of an earlier export of the same name
         card["evaluation"] = json.loads(card_path.read_text()).get("evaluation", {})
+    if args.verify:
+        card["onnx_parity"] = verify_parity(model, args.out, args.verify, args.verify_scenes)
+        print(f"onnxruntime vs eager torch: {card['onnx_parity']}")
     write_card(card, card_path)
     print(f"wrote {args.out} ({args.out.stat().st_size / 2**20:.1f} MiB) and {card_path}")
     return 0
@@ -122,6 +132,43 @@ def export_onnx(model, out: Path, passes: tuple[str, ...], name: str, version: s
     onnx.save(proto, str(out))
 
 
+def verify_parity(model, onnx_path: Path, data: Path, scenes: int) -> dict[str, Any]:
+    """Largest onnxruntime-vs-eager differences over scenes x presence configurations."""
+    import numpy as np
+
+    from model_export.data.dataset import BinPickingDataset
+    from model_export.evaluate import CONDITION_PRESENCE
+    from model_export.predict import OnnxPredictor, TorchPredictor
+
+    c = model.config
+    eager, onnx = TorchPredictor(model), OnnxPredictor(onnx_path)
+    dataset = BinPickingDataset(data, (c.input_height, c.input_width), limit=scenes)
+    worst = {"boxes_px": 0.0, "scores": 0.0, "masks": 0.0, "count_mismatches": 0}
+    for i in range(len(dataset)):
+        sample = dataset[i]
+        for presence in CONDITION_PRESENCE.values():
+            a, b = (
+                eager(sample.rgb, sample.depth, presence),
+                onnx(sample.rgb, sample.depth, presence),
+            )
+            for name, det in a.passes.items():
+                other = b.passes[name]
+                if len(det.scores) != len(other.scores):
+                    worst["count_mismatches"] += 1
+                    continue
+                if len(det.scores):
+                    worst["boxes_px"] = max(
+                        worst["boxes_px"], float(np.abs(det.boxes - other.boxes).max())
+                    )
+                    worst["scores"] = max(
+                        worst["scores"], float(np.abs(det.scores - other.scores).max())
+                    )
+                    worst["masks"] = max(
+                        worst["masks"], float(np.abs(det.masks - other.masks).max())
+                    )
+    return {"scenes": len(dataset), "data": str(data), "max_abs_diff": worst}
+
+
 def model_card(
     model, meta: dict[str, Any], checkpoint: Path, out: Path, name: str, version: str, passes
 ) -> dict[str, Any]:
@@ -178,6 +225,7 @@ def render_card(card: dict[str, Any]) -> str:
         f"- Steps: {t['steps']} x batch {t['batch_size']}, seed {t['seed']}, "
         f"wall time {t['wall_time_s'] / 3600:.2f} h on {t['hardware']}",
         f"- sha256: `{card['sha256']}`",
+        f"- onnxruntime vs eager torch: {json.dumps(card.get('onnx_parity'))}",
         "",
         "## Evaluation (`mmrnet eval`)",
         "",

@@ -34,7 +34,9 @@ class Settings(BaseSettings):
     log_level: str = "info"
 
     # --- decisions ----------------------------------------------------------------------
-    score_threshold: float | None = Field(None, ge=0, le=1)  # None: the model's own threshold
+    # Detections below this take no part in the response or MC; `mmrnet eval` uses the same
+    # default, so offline MC figures describe what the service returns. None: the model's own.
+    score_threshold: float | None = Field(0.5, ge=0, le=1)
     mc_mask_threshold: float = Field(0.5, ge=0, le=1)
     mc_box_threshold: float = Field(0.5, ge=0, le=1)
     # One modality left: "unsafe" marks every object unsafe (conservative); "score" keeps

@@ -8,7 +8,7 @@ import zlib
 import cv2
 import numpy as np
 import pytest
-from conftest import files_of, npy_bytes, png_bytes
+from api_helpers import files_of, npy_bytes, png_bytes
 
 
 def assert_error(r, status: int, code: str) -> dict:

@@ -5,7 +5,7 @@ from __future__ import annotations
 import cv2
 import numpy as np
 import pytest
-from conftest import files_of, npy_bytes, png_bytes
+from api_helpers import files_of, npy_bytes, png_bytes
 
 from service.perception.consistency import box_consistency, mask_consistency
 from service.perception.masks import decode_rle

@@ -8,7 +8,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
-from conftest import files_of
+from api_helpers import files_of
 
 
 def metric(text: str, name: str, **labels: str) -> float:
