@@ -45,11 +45,30 @@ class SoftGateFusion(nn.Module):
         for (name, _), gates in zip(features[0].items(), self.gates, strict=True):
             per_modality = [f[name] for f in features]
             stacked_input = torch.cat(per_modality, dim=1)
-            logits = torch.stack([gate(stacked_input) for gate in gates], dim=1)
-            w = torch.softmax(logits + mask[:, :, None, None, None], dim=1)
-            fused[name] = torch.cat([f * w[:, m] for m, f in enumerate(per_modality)], dim=1)
-            weights[name] = w
+            logits = [
+                gate(stacked_input) + mask[:, m, None, None, None] for m, gate in enumerate(gates)
+            ]
+            w = softmax_across(logits)
+            fused[name] = torch.cat([f * w_m for f, w_m in zip(per_modality, w, strict=True)], 1)
+            weights[name] = torch.stack(w, dim=1)
         return fused, weights
+
+
+def softmax_across(logits: list[torch.Tensor]) -> list[torch.Tensor]:
+    """Softmax over a list of same-shaped tensors, element by element.
+
+    The same values as ``torch.softmax(torch.stack(logits, 1), 1)``, written with element-wise
+    ops only: onnxruntime's Softmax over a non-last axis of a 5-D tensor took ~185 ms of a
+    ~500 ms MC-scored call here.
+    """
+    top = logits[0]
+    for x in logits[1:]:
+        top = torch.maximum(top, x)
+    exps = [torch.exp(x - top) for x in logits]
+    total = exps[0]
+    for e in exps[1:]:
+        total = total + e
+    return [e / total for e in exps]
 
 
 class ConcatFusion(nn.Module):

@@ -1,0 +1,97 @@
+"""Model latency, measured side by side in one run (this machine is noisy: read the ratios).
+
+For one checkpoint, at its input size, on real scenes:
+
+- fused-only pass in onnxruntime (goal <= 0.15 s on 2 cores)
+- MC-scored call: fused + RGB-only + depth-only passes sharing backbones, one ONNX call
+  (goal <= 1.8x fused-only)
+- three independent full passes (the naive way to get the same three outputs, ~3x)
+- eager torch fused-only pass vs onnxruntime (goal: onnxruntime >= 1.5x faster)
+
+Timings are interleaved round-robin so that background load hits every variant alike.
+
+    .venv/bin/python bench/bench_model.py --checkpoint runs/default/last.pt [--reps 20]
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import sys
+import tempfile
+import time
+from collections.abc import Callable
+from pathlib import Path
+
+import numpy as np
+
+REPO = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(REPO))
+
+from model_export.data.dataset import BinPickingDataset  # noqa: E402
+from model_export.export import export_onnx  # noqa: E402
+from model_export.predict import OnnxPredictor, TorchPredictor  # noqa: E402
+from model_export.training import load_checkpoint  # noqa: E402
+
+BOTH = np.array([1, 1], np.float32)
+PRESENCES = (BOTH, np.array([1, 0], np.float32), np.array([0, 1], np.float32))
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--checkpoint", type=Path, default=REPO / "runs/default/last.pt")
+    parser.add_argument("--data", type=Path, default=REPO / "tests/data/sample")
+    parser.add_argument("--reps", type=int, default=20)
+    parser.add_argument("--threads", type=int, default=2)
+    args = parser.parse_args()
+
+    import torch
+
+    torch.set_num_threads(args.threads)
+    model, _ = load_checkpoint(args.checkpoint)
+    c = model.config
+    with tempfile.TemporaryDirectory() as tmp:
+        fused_path, mc_path = Path(tmp) / "fused.onnx", Path(tmp) / "mc.onnx"
+        export_onnx(model, fused_path, ("fused",), "bench", "0")
+        export_onnx(model, mc_path, ("fused", "rgb", "depth"), "bench", "0")
+        fused = OnnxPredictor(fused_path, args.threads)
+        mc = OnnxPredictor(mc_path, args.threads)
+        eager = TorchPredictor(model, passes=("fused",))
+        sample = BinPickingDataset(args.data, (c.input_height, c.input_width))[0]
+        x = (sample.rgb, sample.depth)
+
+        variants: dict[str, Callable[[], object]] = {
+            "fused-only (onnxruntime)": lambda: fused(*x, BOTH),
+            "MC-scored: 3 passes, shared backbones": lambda: mc(*x, BOTH),
+            "3 independent full passes": lambda: [fused(*x, p) for p in PRESENCES],
+            "fused-only (eager torch)": lambda: eager(*x, BOTH),
+        }
+        times: dict[str, list[float]] = {name: [] for name in variants}
+        for fn in variants.values():  # warm-up
+            fn()
+        for _ in range(args.reps):
+            for name, fn in variants.items():
+                t0 = time.perf_counter()
+                fn()
+                times[name].append(time.perf_counter() - t0)
+        n = len(mc(*x, BOTH).passes["fused"].scores)
+
+    med = {name: statistics.median(t) for name, t in times.items()}
+    base = med["fused-only (onnxruntime)"]
+    print(f"{c.variant} model, input {c.input_height}x{c.input_width}, {args.threads} threads, "
+          f"{args.reps} interleaved reps, {n} fused detections on the scene")  # fmt: skip
+    print(f"{'variant':40s} {'median ms':>10s} {'x fused':>8s}")
+    for name, m in med.items():
+        print(f"{name:40s} {m * 1000:10.1f} {m / base:8.2f}")
+    print()
+    print(f"fused-only pass: {base:.3f} s (goal <= 0.15 s)")
+    mc_ratio = med["MC-scored: 3 passes, shared backbones"] / base
+    print(f"MC-scored / fused-only: {mc_ratio:.2f}x (goal <= 1.8x)")
+    print(f"3 independent passes / fused-only: {med['3 independent full passes'] / base:.2f}x")
+    print(
+        f"eager torch / onnxruntime: {med['fused-only (eager torch)'] / base:.2f}x (goal >= 1.5x)"
+    )
+
+
+if __name__ == "__main__":
+    main()
