@@ -1,30 +1,19 @@
 """One inference interface over eager torch models and exported ONNX files.
 
-Evaluation, the study and the parity test call a ``Predictor`` and get, per pass,
-plain numpy detections: exactly what the service receives from onnxruntime.
+Evaluation, the study and the parity test call a predictor as
+``predictor(rgb [3, H, W], depth [1, H, W], presence [2]) -> ModelOutput`` and get, per
+pass, plain numpy detections: the service's own types, from the service's own ONNX runner.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
+from service.inference.session import ModelOutput, OnnxModel, PassOutput
+
 PASSES = ("fused", "rgb", "depth")
-
-
-@dataclass(frozen=True)
-class PassDetections:
-    boxes: np.ndarray  # float32 [N, 4] xyxy, model-input pixels
-    scores: np.ndarray  # float32 [N]
-    masks: np.ndarray  # float32 [N, M, M] box-frame probabilities
-
-
-@dataclass(frozen=True)
-class Prediction:
-    passes: dict[str, PassDetections]
-    gate_weights: np.ndarray | None  # [2, h, w] or None for ungated variants
 
 
 def pass_presences(presence: np.ndarray) -> dict[str, np.ndarray]:
@@ -46,52 +35,33 @@ class TorchPredictor:
         self.model = model.eval()
         self.passes = passes
 
-    def __call__(self, rgb: np.ndarray, depth: np.ndarray, presence: np.ndarray) -> Prediction:
+    def __call__(self, rgb: np.ndarray, depth: np.ndarray, presence: np.ndarray) -> ModelOutput:
         torch = self.torch
         with torch.inference_mode():
             rgb_t = torch.from_numpy(rgb)[None]
             depth_t = torch.from_numpy(depth)[None]
             pres = torch.from_numpy(presence.astype(np.float32))[None]
             features = self.model.extract(rgb_t, depth_t, pres)
-            out: dict[str, PassDetections] = {}
+            out: dict[str, PassOutput] = {}
             gates = None
             for name in self.passes:
                 p = torch.from_numpy(pass_presences(presence.astype(np.float32))[name])[None]
                 det, _, weights = self.model.detect(features, p, tuple(rgb.shape[-2:]))
                 d = det[0]
-                out[name] = PassDetections(
+                out[name] = PassOutput(
                     d["boxes"].numpy(), d["scores"].numpy(), d["masks"][:, 0].numpy()
                 )
                 if name == "fused" and "1" in weights:
                     gates = weights["1"][0].mean(dim=1).numpy()
-        return Prediction(out, gates)
+        return ModelOutput(out, gates)
 
 
 class OnnxPredictor:
-    """An exported model run by onnxruntime (the same call the service makes)."""
+    """An exported model, run by the service's ``OnnxModel``: what is evaluated is what serves."""
 
     def __init__(self, path: str | Path, threads: int = 2) -> None:
-        import onnxruntime as ort
+        self.model = OnnxModel(path, intra_op_threads=threads)
+        self.session = self.model.session
 
-        options = ort.SessionOptions()
-        options.intra_op_num_threads = threads
-        options.inter_op_num_threads = 1
-        self.session = ort.InferenceSession(str(path), options, providers=["CPUExecutionProvider"])
-        self.output_names = [o.name for o in self.session.get_outputs()]
-
-    def __call__(self, rgb: np.ndarray, depth: np.ndarray, presence: np.ndarray) -> Prediction:
-        values = self.session.run(
-            None,
-            {
-                "rgb": rgb[None].astype(np.float32),
-                "depth": depth[None].astype(np.float32),
-                "presence": presence.astype(np.float32),
-            },
-        )
-        named = dict(zip(self.output_names, values, strict=True))
-        passes = {
-            p: PassDetections(named[f"{p}_boxes"], named[f"{p}_scores"], named[f"{p}_masks"])
-            for p in PASSES
-            if f"{p}_boxes" in named
-        }
-        return Prediction(passes, named.get("gate_weights"))
+    def __call__(self, rgb: np.ndarray, depth: np.ndarray, presence: np.ndarray) -> ModelOutput:
+        return self.model.run(rgb, depth[0], (float(presence[0]), float(presence[1])))

@@ -82,14 +82,17 @@ class OnnxModel:
         except Exception as exc:  # onnxruntime raises several types for a bad file
             raise ModelLoadError(f"cannot load ONNX model {path}: {exc}") from exc
         self.info = self._read_info(path)
-        self._has_gates = "gate_weights" in self.info.outputs
-        self._output_names = list(OUTPUT_NAMES) + (["gate_weights"] if self._has_gates else [])
+        self.passes = tuple(p for p in PASSES if f"{p}_boxes" in self.info.outputs)
+        self._output_names = [f"{p}_{k}" for p in self.passes for k in ("boxes", "scores", "masks")]
+        if "gate_weights" in self.info.outputs:
+            self._output_names.append("gate_weights")
 
     def _read_info(self, path: Path) -> ModelInfo:
         inputs = {i.name: list(i.shape) for i in self.session.get_inputs()}
         outputs = {o.name: list(o.shape) for o in self.session.get_outputs()}
         missing = [n for n in INPUT_NAMES if n not in inputs]
-        missing += [n for n in OUTPUT_NAMES if n not in outputs]
+        # A fused-only export (benchmarks) has just the fused outputs; the service needs all.
+        missing += [n for n in OUTPUT_NAMES if n.startswith("fused_") and n not in outputs]
         if missing:
             raise ModelLoadError(f"{path} does not follow the ONNX contract; missing {missing}")
         meta = self.session.get_modelmeta().custom_metadata_map
@@ -134,7 +137,7 @@ class OnnxModel:
                 scores=values[f"{p}_scores"].reshape(-1),
                 masks=values[f"{p}_masks"].reshape(-1, self.info.mask_size, self.info.mask_size),
             )
-            for p in PASSES
+            for p in self.passes
         }
         return ModelOutput(passes, values.get("gate_weights"))
 
