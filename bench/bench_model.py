@@ -29,7 +29,11 @@ REPO = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(REPO))
 
 from model_export.data.dataset import BinPickingDataset  # noqa: E402
-from model_export.export import export_onnx  # noqa: E402
+from model_export.export import (  # noqa: E402
+    add_test_time_arguments,
+    export_onnx,
+    test_time_overrides,
+)
 from model_export.predict import OnnxPredictor, TorchPredictor  # noqa: E402
 from model_export.training import load_checkpoint  # noqa: E402
 
@@ -43,12 +47,13 @@ def main() -> None:
     parser.add_argument("--data", type=Path, default=REPO / "tests/data/sample")
     parser.add_argument("--reps", type=int, default=20)
     parser.add_argument("--threads", type=int, default=2)
+    add_test_time_arguments(parser)
     args = parser.parse_args()
 
     import torch
 
     torch.set_num_threads(args.threads)
-    model, _ = load_checkpoint(args.checkpoint)
+    model, _ = load_checkpoint(args.checkpoint, test_time_overrides(args))
     c = model.config
     with tempfile.TemporaryDirectory() as tmp:
         fused_path, mc_path = Path(tmp) / "fused.onnx", Path(tmp) / "mc.onnx"
@@ -78,8 +83,9 @@ def main() -> None:
 
     med = {name: statistics.median(t) for name, t in times.items()}
     base = med["fused-only (onnxruntime)"]
-    print(f"{c.variant} model, input {c.input_height}x{c.input_width}, {args.threads} threads, "
-          f"{args.reps} interleaved reps, {n} fused detections on the scene")  # fmt: skip
+    print(f"{c.variant} model, {c.rpn_post_nms_test} proposals, input {c.input_height}x"
+          f"{c.input_width}, {args.threads} threads, {args.reps} interleaved reps, "
+          f"{n} fused detections on the scene")  # fmt: skip
     print(f"{'variant':40s} {'median ms':>10s} {'x fused':>8s}")
     for name, m in med.items():
         print(f"{name:40s} {m * 1000:10.1f} {m / base:8.2f}")

@@ -228,8 +228,13 @@ def summarize_mc(records: list[dict[str, Any]], image_mc: dict[str, list[float]]
     }
 
 
-def load_predictor(checkpoint: Path | None, onnx: Path | None, threads: int):
-    """(predictor, model input size, score threshold, description) for a checkpoint or ONNX file."""
+def load_predictor(
+    checkpoint: Path | None, onnx: Path | None, threads: int, test_time: dict | None = None
+):
+    """(predictor, model input size, score threshold, description) for a checkpoint or ONNX file.
+
+    ``test_time`` overrides inference-only settings of a checkpoint (an ONNX file has its own).
+    """
     from model_export.predict import OnnxPredictor, TorchPredictor
 
     if checkpoint is not None:
@@ -238,7 +243,7 @@ def load_predictor(checkpoint: Path | None, onnx: Path | None, threads: int):
         from model_export.training import load_checkpoint
 
         torch.set_num_threads(threads)
-        model, _ = load_checkpoint(checkpoint)
+        model, _ = load_checkpoint(checkpoint, test_time)
         c = model.config
         return (
             TorchPredictor(model),
@@ -253,6 +258,8 @@ def load_predictor(checkpoint: Path | None, onnx: Path | None, threads: int):
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
+    from model_export.export import add_test_time_arguments
+
     parser.add_argument("--data", required=True, type=Path, nargs="+", help="split directories")
     source = parser.add_mutually_exclusive_group(required=True)
     source.add_argument("--checkpoint", type=Path, help="a training checkpoint (last.pt)")
@@ -269,12 +276,16 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument("--card", type=Path, help="model card JSON to write the metrics into")
     parser.add_argument("--threads", type=int, default=2, help="CPU threads for inference")
+    add_test_time_arguments(parser)
 
 
 def run(args: argparse.Namespace) -> int:
     from model_export.data.dataset import BinPickingDataset
+    from model_export.export import test_time_overrides
 
-    predictor, size, _, source = load_predictor(args.checkpoint, args.onnx, args.threads)
+    predictor, size, _, source = load_predictor(
+        args.checkpoint, args.onnx, args.threads, test_time_overrides(args)
+    )
     args.out.mkdir(parents=True, exist_ok=True)
     splits = {}
     for root in args.data:

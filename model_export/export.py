@@ -36,12 +36,31 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="compare onnxruntime with eager torch on scenes of this split; record it in the card",
     )
     parser.add_argument("--verify-scenes", type=int, default=5, help="scenes used by --verify")
+    add_test_time_arguments(parser)
+
+
+def add_test_time_arguments(parser: argparse.ArgumentParser) -> None:
+    """Inference-only settings (defaults: the checkpoint's), shared by export, eval and bench."""
+    parser.add_argument(
+        "--test-proposals",
+        type=int,
+        help="RPN proposals kept after NMS (default: the checkpoint's)",
+    )
+    parser.add_argument(
+        "--test-pre-nms",
+        type=int,
+        help="RPN proposals per level before NMS (default: the checkpoint's)",
+    )
+
+
+def test_time_overrides(args: argparse.Namespace) -> dict[str, int | None]:
+    return {"rpn_post_nms_test": args.test_proposals, "rpn_pre_nms_test": args.test_pre_nms}
 
 
 def run(args: argparse.Namespace) -> int:
     from model_export.training import load_checkpoint
 
-    model, meta = load_checkpoint(args.checkpoint)
+    model, meta = load_checkpoint(args.checkpoint, test_time_overrides(args))
     passes = ("fused", "rgb", "depth") if args.passes == "all" else ("fused",)
     name = args.name or args.out.stem
     export_onnx(model, args.out, passes, name, args.version)

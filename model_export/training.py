@@ -301,10 +301,29 @@ def hardware_description(device: torch.device) -> str:
     return f"CPU, {torch.get_num_threads()} threads ({os.cpu_count()} cores)"
 
 
-def load_checkpoint(path: str | Path) -> tuple[torch.nn.Module, dict[str, Any]]:
-    """A trained model (eval mode, CPU) and its checkpoint metadata."""
+# Inference-only settings that may differ from training without touching any weight.
+TEST_TIME_FIELDS = (
+    "rpn_pre_nms_test",
+    "rpn_post_nms_test",
+    "score_threshold",
+    "detections_per_image",
+)
+
+
+def load_checkpoint(
+    path: str | Path, test_time: dict[str, Any] | None = None
+) -> tuple[torch.nn.Module, dict[str, Any]]:
+    """A trained model (eval mode, CPU) and its checkpoint metadata.
+
+    ``test_time`` overrides inference-only settings (``TEST_TIME_FIELDS``), e.g. fewer
+    proposals for a faster exported model.
+    """
     state = torch.load(path, map_location="cpu", weights_only=False)
-    model = build_model(ModelConfig(**state["config"]))
+    overrides = {k: v for k, v in (test_time or {}).items() if v is not None}
+    unknown = set(overrides) - set(TEST_TIME_FIELDS)
+    if unknown:
+        raise ValueError(f"not inference-only settings: {sorted(unknown)}")
+    model = build_model(ModelConfig(**{**state["config"], **overrides}))
     model.load_state_dict(state["model"])
     return model.eval(), {k: v for k, v in state.items() if k not in ("model", "optimizer")}
 
