@@ -367,7 +367,8 @@ class ExactPassPredictor:
         self.inner = fused_only
 
     def __call__(self, rgb: np.ndarray, depth: np.ndarray, presence: np.ndarray):
-        from model_export.predict import Prediction, pass_presences
+        from model_export.predict import pass_presences
+        from service.inference.session import ModelOutput
 
         passes, gates = {}, None
         for name, p in pass_presences(presence.astype(np.float32)).items():
@@ -375,7 +376,7 @@ class ExactPassPredictor:
             passes[name] = pred.passes["fused"]
             if name == "fused":
                 gates = pred.gate_weights
-        return Prediction(passes, gates)
+        return ModelOutput(passes, gates)
 
 
 def make_predictor(model):
@@ -581,6 +582,7 @@ def evaluate_variant(
             from model_export.faults import FAULTS
 
             dataset = BinPickingDataset(test_root, size, limit=args.fault_scenes)
+            study["fault_scenes"] = len(dataset)
             study["faults"] = evaluate_faults(
                 predictor,
                 dataset,
@@ -1479,9 +1481,7 @@ def run(args: argparse.Namespace) -> int:
         )
         for s in SPLITS
     }
-    study["scenes"]["faults"] = (
-        min(args.fault_scenes, study["scenes"]["test"]) if study.get("faults") else 0
-    )
+    study["scenes"]["faults"] = study.get("fault_scenes", 0)
     study["claims"] = claims(study)
     figures = plot_tables(study, args.out)
     test_rel = study.get("reliability", {}).get("by_split", {}).get("test")

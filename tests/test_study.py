@@ -1,0 +1,263 @@
+"""`mmrnet study`: reliability statistics, simulated sensor faults and the end-to-end report.
+
+The end-to-end tests run on 3 tiny generated scenes and a model trained for a few steps, so the
+numbers are meaningless; what is checked is that the study runs, reports missing variants as
+"not trained" and trains a missing one with the reference run's schedule.
+"""
+
+from __future__ import annotations
+
+import json
+from itertools import product
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from model_export.data.augment import SceneArrays
+from model_export.faults import FAULTS, apply_fault, valid_depth
+from model_export.study import (
+    auroc,
+    choose_threshold,
+    flag_stats,
+    reliability_bins,
+    risk_coverage,
+)
+from service.perception.sensor_health import check_depth, check_rgb
+
+
+# -- statistics ------------------------------------------------------------------------------------
+def _pairwise_auroc(scores: np.ndarray, positive: np.ndarray) -> float:
+    pos, neg = scores[positive], scores[~positive]
+    wins = sum(1.0 if p > n else 0.5 if p == n else 0.0 for p, n in product(pos, neg))
+    return wins / (len(pos) * len(neg))
+
+
+def test_auroc_known_cases() -> None:
+    positive = np.array([True, True, False, False, False])
+    assert auroc(np.array([0.9, 0.8, 0.3, 0.2, 0.1]), positive) == 1.0
+    assert auroc(np.array([0.1, 0.2, 0.7, 0.8, 0.9]), positive) == 0.0
+    assert auroc(np.full(5, 0.4), positive) == 0.5
+    assert auroc(np.array([0.5, 0.2, 0.5, 0.1, 0.3]), positive) == pytest.approx(
+        _pairwise_auroc(np.array([0.5, 0.2, 0.5, 0.1, 0.3]), positive)
+    )
+    assert auroc(np.array([0.1, 0.2]), np.array([True, True])) is None
+
+
+def test_auroc_matches_pairwise_definition_with_ties() -> None:
+    rng = np.random.default_rng(0)
+    scores = rng.integers(0, 6, 60).astype(float)  # many ties
+    positive = rng.random(60) < 0.3
+    assert auroc(scores, positive) == pytest.approx(_pairwise_auroc(scores, positive))
+
+
+def test_risk_coverage_is_monotone_and_ends_at_the_overall_error() -> None:
+    rng = np.random.default_rng(1)
+    trust = np.round(rng.random(200), 2)  # ties on purpose
+    bad = rng.random(200) < 0.4
+    curve = risk_coverage(trust, bad)
+    cov = np.array(curve["coverage"])
+    assert np.all(np.diff(cov) > 0) and cov[-1] == pytest.approx(1.0)
+    assert np.all(np.diff(curve["threshold"]) < 0)  # lower thresholds keep more
+    assert curve["risk"][-1] == pytest.approx(bad.mean())
+    # each point: the bad share among detections with trust >= its threshold
+    for c, r, t in zip(cov, curve["risk"], curve["threshold"], strict=True):
+        kept = trust >= t
+        assert c == pytest.approx(kept.mean()) and r == pytest.approx(bad[kept].mean())
+    perfect = risk_coverage(np.array([0.9, 0.8, 0.2, 0.1]), np.array([0, 0, 1, 1], bool))
+    assert perfect["risk"] == [0.0, 0.0, 1 / 3, 0.5]
+
+
+def test_threshold_rule_picks_the_lowest_threshold_flagging_80_percent() -> None:
+    mc = np.array([0.1, 0.2, 0.3, 0.4, 0.5, 0.35, 0.9, 0.95])
+    bad = np.array([1, 1, 1, 1, 1, 0, 0, 0], bool)
+    # 4 of 5 bad (80%) must satisfy mc < t: the 4th lowest bad MC is 0.4 -> t = 0.41
+    assert choose_threshold(mc, bad) == pytest.approx(0.41)
+    assert choose_threshold(mc, bad, target=1.0) == pytest.approx(0.51)
+    stats = flag_stats(mc, bad, 0.41)
+    assert stats["bad_caught"] == pytest.approx(0.8)
+    assert stats["good_lost"] == pytest.approx(1 / 3)  # 0.35 is flagged
+    assert choose_threshold(mc, np.zeros(8, bool)) is None
+    assert choose_threshold(np.ones(5), np.ones(5, bool)) is None  # MC 1.0 cannot be flagged
+
+
+def test_reliability_bins_count_and_rate() -> None:
+    signal = np.array([0.05, 0.15, 0.15, 0.95, 1.0])
+    good = np.array([0, 1, 0, 1, 1], bool)
+    bins = reliability_bins(signal, good)
+    assert [b["count"] for b in bins] == [1, 2, 0, 0, 0, 0, 0, 0, 0, 2]
+    assert bins[1]["good_rate"] == 0.5 and bins[9]["good_rate"] == 1.0
+    assert bins[2]["good_rate"] is None
+
+
+# -- faults ---------------------------------------------------------------------------------------
+@pytest.fixture
+def scene() -> SceneArrays:
+    rng = np.random.default_rng(2)
+    h, w = 120, 160
+    yy, xx = np.mgrid[0:h, 0:w]
+    rgb = np.stack([xx * 255 // w, yy * 255 // h, (xx + yy) % 256], -1).astype(np.uint8)
+    rgb = np.clip(rgb.astype(int) + rng.integers(-10, 10, rgb.shape), 0, 255).astype(np.uint8)
+    depth = (0.7 + 0.1 * np.sin(xx / 9.0) * np.cos(yy / 7.0)).astype(np.float32)
+    depth[rng.random((h, w)) < 0.06] = np.nan  # the sensor's own holes
+    masks = np.zeros((1, h, w), np.uint8)
+    masks[0, 30:60, 40:90] = 1
+    return SceneArrays(rgb=rgb, depth_m=depth, masks=masks, materials=("plain",))
+
+
+def _fault(scene: SceneArrays, name: str, seed: int = 0) -> SceneArrays:
+    return apply_fault(scene, name, np.random.default_rng(seed))
+
+
+def test_clean_scene_passes_the_health_check(scene: SceneArrays) -> None:
+    assert check_rgb(scene.rgb).ok and check_depth(scene.depth_m).ok
+    assert _fault(scene, "none") is scene
+
+
+def test_rgb_faults(scene: SceneArrays) -> None:
+    black = _fault(scene, "rgb_black")
+    assert black.rgb.dtype == np.uint8 and black.rgb.max() == 0
+    assert check_rgb(black.rgb).reason == "rgb_black"
+    sat = _fault(scene, "rgb_saturated")
+    assert sat.rgb.dtype == np.uint8 and np.all(sat.rgb >= scene.rgb)
+    assert (sat.rgb == 255).mean() > 0.5 and (scene.rgb == 255).mean() < 0.05
+    blurred = _fault(scene, "rgb_blurred")
+
+    # blur removes the pixel noise: neighbouring pixels differ far less
+    def roughness(a: np.ndarray) -> float:
+        return float(np.abs(np.diff(a.astype(float), axis=1)).mean())
+
+    assert roughness(blurred.rgb) < 0.3 * roughness(scene.rgb)
+    assert abs(float(blurred.rgb.mean()) - float(scene.rgb.mean())) < 3
+    for f in (black, sat, blurred):  # RGB faults leave depth and ground truth alone
+        np.testing.assert_array_equal(f.depth_m, scene.depth_m)
+        np.testing.assert_array_equal(f.masks, scene.masks)
+
+
+def test_depth_zeroed_is_flagged(scene: SceneArrays) -> None:
+    zeroed = _fault(scene, "depth_zeroed")
+    assert np.all(zeroed.depth_m == 0) and not valid_depth(zeroed.depth_m).any()
+    health = check_depth(zeroed.depth_m)
+    assert not health.ok and health.reason == "depth_empty"
+    np.testing.assert_array_equal(zeroed.rgb, scene.rgb)
+
+
+@pytest.mark.parametrize("percent", [30, 60, 90])
+def test_depth_dropout_invalidates_that_share_of_valid_depth(
+    scene: SceneArrays, percent: int
+) -> None:
+    before = valid_depth(scene.depth_m)
+    out = _fault(scene, f"depth_dropout_{percent}")
+    after = valid_depth(out.depth_m)
+    assert not np.any(after & ~before)  # no pixel becomes valid
+    lost = 1 - after[before].mean()
+    assert lost == pytest.approx(percent / 100, abs=0.01)
+    np.testing.assert_array_equal(out.depth_m[after], scene.depth_m[after])  # the rest untouched
+    # dropout comes in blobs: a dropped pixel's right neighbour is dropped far more often
+    # than chance
+    dropped = before & ~after
+    both = dropped[:, :-1] & before[:, 1:]
+    assert (dropped[:, 1:][both]).mean() > percent / 100 + 0.5 * (1 - percent / 100)
+    # the 90% case is what the health check is for: more than its 90% limit is invalid
+    if percent == 90:
+        assert check_depth(out.depth_m).reason == "depth_mostly_invalid"
+
+
+def test_depth_noise_x3_adds_twice_root_two_sensor_sigma(scene: SceneArrays) -> None:
+    from model_export.faults import SENSOR_NOISE_K
+
+    out = _fault(scene, "depth_noise_x3")
+    valid = valid_depth(scene.depth_m)
+    np.testing.assert_array_equal(valid, valid_depth(out.depth_m))
+    z = scene.depth_m[valid]
+    residual = (out.depth_m[valid] - z) / (SENSOR_NOISE_K * z**2)
+    # total sigma 3x the sensor's: the added part is sqrt(9 - 1) = 2.83 sensor sigmas
+    assert residual.std() == pytest.approx(np.sqrt(8), rel=0.05)
+    assert abs(residual.mean()) < 0.1
+
+
+def test_unknown_fault_is_refused(scene: SceneArrays) -> None:
+    with pytest.raises(KeyError):
+        _fault(scene, "lens_flare")
+    assert set(FAULTS) == {
+        "rgb_black", "rgb_saturated", "rgb_blurred", "depth_zeroed", "depth_dropout_30",
+        "depth_dropout_60", "depth_dropout_90", "depth_noise_x3",
+    }  # fmt: skip
+
+
+# -- end to end -----------------------------------------------------------------------------------
+SIZE = "96x128"
+
+
+@pytest.fixture(scope="module")
+def tiny(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
+    pytest.importorskip("torch")
+    pytest.importorskip("pybullet")
+    from service.cli import main
+
+    root = tmp_path_factory.mktemp("study")
+    scenes = root / "scenes"
+    assert main(["sim", "--out", str(scenes), "--split", "test", "--scenes", "3", "--seed", "5",
+                 "--size", SIZE, "--workers", "1"]) == 0  # fmt: skip
+    data = root / "data"
+    data.mkdir()
+    for split in ("train", "val", "test", "test-novel"):
+        (data / split).symlink_to(scenes, target_is_directory=True)
+    run = root / "default"
+    assert main(["train", "--data", str(scenes), "--out", str(run), "--profile", "tiny",
+                 "--size", SIZE, "--seed", "0", "--threads", "1"]) == 0  # fmt: skip
+    return {"root": root, "data": data, "default": run / "last.pt"}
+
+
+def _study(tiny: dict[str, Path], out: Path, *extra: str) -> dict:
+    from service.cli import main
+
+    argv = ["study", "--data-root", str(tiny["data"]), "--out", str(out),
+            "--checkpoint", f"default={tiny['default']}", "--limit", "3", "--fault-scenes", "2",
+            "--gate-scenes", "1", "--threads", "1", *extra]  # fmt: skip
+    assert main(argv) == 0
+    assert (out / "report.md").is_file()
+    return json.loads((out / "study.json").read_text())
+
+
+def test_study_reports_missing_variants_as_not_trained(tiny: dict[str, Path]) -> None:
+    out = tiny["root"] / "out"
+    study = _study(tiny, out, "--runs", str(tiny["root"] / "no-runs"))
+    assert list(study["variants"]) == ["default"]
+    default = study["variants"]["default"]
+    assert set(default["splits"]) == {"train", "val", "test", "test-novel"}
+    assert default["checkpoint"]["step"] == 6 and default["checkpoint"]["hardware"]
+    assert set(study["faults"]) == {"none", *FAULTS}
+    assert study["faults"]["rgb_black"]["on"]["health_failures"] == {"rgb:rgb_black": 2}
+    assert study["faults"]["rgb_black"]["on"]["modes"] == {"depth_only": 2}
+    assert study["faults"]["rgb_black"]["off"]["modes"] == {"fused": 2}
+    assert study["faults"]["depth_zeroed"]["on"]["modes"] == {"rgb_only": 2}
+    assert {c["id"]: c["verdict"] for c in study["claims"]}["A1"] == "not measurable"
+    report = (out / "report.md").read_text()
+    table_a = report.split("## Table A")[1].split("## Table B")[0]
+    for label in ("RGB only", "depth only", "concat fusion", "gated (MSG) fusion"):
+        row = next(line for line in table_a.splitlines() if line.startswith(f"| {label}"))
+        assert row.count("not trained") == 4, row
+    default_row = next(line for line in table_a.splitlines() if "dynamic ensemble" in line)
+    assert "not trained" not in default_row
+    for figure in ("gates.png", "faults.png", "table_a.png", *study["figures"]):
+        assert (out / figure).stat().st_size > 0
+
+
+def test_study_trains_a_missing_variant_with_the_reference_schedule(
+    tiny: dict[str, Path],
+) -> None:
+    from model_export.study import read_meta
+
+    runs = tiny["root"] / "runs"
+    study = _study(tiny, tiny["root"] / "out-train", "--runs", str(runs), "--train",
+                   "--variants", "rgb", "default", "--fault-scenes", "0")  # fmt: skip
+    assert (runs / "rgb" / "last.pt").is_file()
+    meta, ref = read_meta(runs / "rgb" / "last.pt"), read_meta(tiny["default"])
+    assert meta["config"]["variant"] == "rgb"
+    for key in ("steps", "size", "seed", "batch_size", "lr", "profile"):
+        assert meta["settings"][key] == ref["settings"][key], key
+    assert study["trained_now"]["rgb"][:1] == ["train"]
+    assert set(study["variants"]) == {"rgb", "default"}
+    assert set(study["variants"]["rgb"]["splits"]) == {"test", "test-novel"}
+    assert "faults" not in study
