@@ -643,7 +643,9 @@ def plot_gates(maps: list[dict[str, Any]], path: Path) -> None:
     """Rows: scenes; columns: RGB, depth, then RGB / depth gate weight per condition."""
     plt = _plt()
     cols = 2 + 2 * len(CONDITIONS)
-    fig, axes = plt.subplots(len(maps), cols, figsize=(2.2 * cols, 1.9 * len(maps)), squeeze=False)
+    fig, axes = plt.subplots(
+        len(maps), cols, figsize=(2.0 * cols, 1.7 * len(maps)), squeeze=False, layout="constrained"
+    )
     titles = {"both": "both", "rgb_off": "RGB off", "depth_off": "depth off"}
     image = None
     for row, m in zip(axes, maps, strict=True):
@@ -1007,7 +1009,9 @@ def render_report(study: dict[str, Any]) -> str:
             f"({rel['val']['bad']} bad). On test it flags "
             f"{_f(on_test.get('bad_caught'), 100)}% of the bad detections and "
             f"{_f(on_test.get('good_lost'), 100)}% of the good ones "
-            f"({on_test.get('bad', 0)} bad, {on_test.get('good', 0)} good).",
+            f"({on_test.get('bad', 0)} bad, {on_test.get('good', 0)} good); in the service "
+            f"{_f(on_test.get('flagged'), 100)}% of all fused test detections would be "
+            "marked pick-unsafe by the MC-mask rule.",
         ]
         conf = rel["on_test"].get("confidence", {})
         if conf.get("threshold") is not None:
@@ -1102,6 +1106,7 @@ def render_report(study: dict[str, Any]) -> str:
         ]
         L.append(f"| {label} | {' | '.join(cells)} | {ref[0]} | {ref[1]} |")
     L += [
+        *_figure(study, "table_a.png", "mask AP by variant"),
         "",
         "## Table B (paper Table 2): dynamic ensemble and missing modalities (test)",
         "",
@@ -1129,16 +1134,12 @@ def render_report(study: dict[str, Any]) -> str:
             ]
             L.append(f"| {label} | {' | '.join(cells)} |")
         L.append(f"| *paper: {VARIANTS[key].paper_name}* | " + " | ".join(map(str, p)) + " |")
-    L += ["", *_retention_sentences(study), ""]
+    L += ["", *_retention_sentences(study), *_figure(study, "table_b.png", "conditions"), ""]
     L += _table_c(study)
     L += _reliability_md(study)
     L += _faults_md(study)
     L += _gates_md(study)
     L += [
-        "## Figures",
-        "",
-        *[f"![{name}]({name})" for name in study.get("figures", [])],
-        "",
         "## Regenerate",
         "",
         "See [README.md](README.md). This report: "
@@ -1146,6 +1147,10 @@ def render_report(study: dict[str, Any]) -> str:
         "",
     ]
     return "\n".join(L)
+
+
+def _figure(study: dict[str, Any], name: str, alt: str) -> list[str]:
+    return ["", f"![{alt}]({name})"] if name in study.get("figures", []) else []
 
 
 def _retention_sentences(study: dict[str, Any]) -> list[str]:
@@ -1193,6 +1198,7 @@ def _table_c(study: dict[str, Any]) -> list[str]:
             f"{vals[2] - vals[1]:+.1f} from test (paper: -19.0 and -11.0).",
         ]
     L += [
+        *_figure(study, "mc_by_split.png", "MC by split"),
         "",
         "### By material (paper Tables 4-5): fused detections matched to ground truth "
         f"(mask IoU >= {GOOD_IOU})",
@@ -1274,7 +1280,11 @@ def _reliability_md(study: dict[str, Any]) -> list[str]:
         ]
         if t["bad"] < MIN_BAD_FOR_CLAIMS:
             L.append(f"Only {t['bad']} bad detections: indicative, not conclusive.")
-    L += ["", "![risk-coverage](risk_coverage.png) ![reliability](reliability_diagram.png)", ""]
+    L += [
+        *_figure(study, "risk_coverage.png", "risk-coverage"),
+        *_figure(study, "reliability_diagram.png", "reliability diagram"),
+        "",
+    ]
     return L
 
 
@@ -1327,7 +1337,7 @@ def _faults_md(study: dict[str, Any]) -> list[str]:
             f"- {name}: {on - off:+.1f} ({off:.1f} -> {on:.1f}{keep}); the check took a modality "
             f"away in {flagged} of {n} scenes."
         )
-    return [*L, "", "![faults](faults.png)", ""]
+    return [*L, *_figure(study, "faults.png", "faults"), ""]
 
 
 def _gates_md(study: dict[str, Any]) -> list[str]:
@@ -1351,10 +1361,11 @@ def _gates_md(study: dict[str, Any]) -> list[str]:
         L += [
             "",
             f"With both inputs the gates favour {lead} on average "
-            f"({max(both['rgb'], both['depth']):.2f} vs {min(both['rgb'], both['depth']):.2f}); "
-            "the paper reports RGB-dominant gates with depth weighted at object edges.",
+            f"({max(both['rgb'], both['depth']):.2f} vs {min(both['rgb'], both['depth']):.2f}): "
+            + ("as in" if lead == "RGB" else "unlike")
+            + " the paper, whose gates favour RGB with depth weighted at object edges.",
         ]
-    return [*L, "", "![gates](gates.png)", ""]
+    return [*L, *_figure(study, "gates.png", "gate heatmaps"), ""]
 
 
 # -- CLI ------------------------------------------------------------------------------------------

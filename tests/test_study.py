@@ -261,3 +261,51 @@ def test_study_trains_a_missing_variant_with_the_reference_schedule(
     assert set(study["variants"]) == {"rgb", "default"}
     assert set(study["variants"]["rgb"]["splits"]) == {"test", "test-novel"}
     assert "faults" not in study
+
+
+# -- claims and exact passes ----------------------------------------------------------------------
+def _variant(ap: dict[str, float], mc_mask: float) -> dict:
+    split = {
+        "num_scenes": 10,
+        "ap": {c: {"box_ap": v, "mask_ap": v} for c, v in ap.items()},
+        "mc": {"image_box": mc_mask, "image_mask": mc_mask, "by_material": {}},
+    }
+    return {"splits": {"test": split}, "checkpoint": {"complete": True}, "warnings": []}
+
+
+def test_claims_are_generated_from_the_numbers() -> None:
+    from model_export.study import claims
+
+    study = {
+        "variants": {
+            "gated_nodel": _variant({"both": 50.0, "rgb_off": 1.0, "depth_off": 40.0}, 0.4),
+            "default": _variant({"both": 49.0, "rgb_off": 40.0, "depth_off": 30.0}, 0.8),
+        }
+    }
+    verdicts = {c["id"]: c for c in claims(study)}
+    assert verdicts["B1"]["verdict"] == "matches" and "(2%)" in verdicts["B1"]["ours"]
+    assert verdicts["B3"]["verdict"] == "matches" and "(82%)" in verdicts["B3"]["ours"]
+    assert verdicts["B4"]["verdict"] == "differs"  # depth off keeps 61% < 80%
+    assert verdicts["B5"]["verdict"] == "matches" and verdicts["B6"]["verdict"] == "matches"
+    assert verdicts["B2"]["verdict"] == "not measurable"  # concat not trained
+    study["variants"]["gated_nodel"]["splits"]["test"]["ap"]["rgb_off"]["mask_ap"] = 45.0
+    assert {c["id"]: c["verdict"] for c in claims(study)}["B1"] == "differs"
+
+
+def test_concat_passes_are_truly_unimodal() -> None:
+    torch = pytest.importorskip("torch")
+    from model_export.model import ModelConfig, build_model
+    from model_export.predict import TorchPredictor
+    from model_export.study import make_predictor
+
+    torch.manual_seed(0)
+    model = build_model(ModelConfig(variant="concat", input_height=64, input_width=96)).eval()
+    model.config.score_threshold = 0.0
+    rng = np.random.default_rng(0)
+    rgb = rng.standard_normal((3, 64, 96)).astype(np.float32)
+    depth = rng.random((1, 64, 96)).astype(np.float32)
+    both = make_predictor(model)(rgb, depth, np.array([1, 1], np.float32))
+    fused_only = TorchPredictor(model, passes=("fused",))
+    for name, presence in (("depth", [0, 1]), ("rgb", [1, 0])):
+        direct = fused_only(rgb, depth, np.array(presence, np.float32)).passes["fused"]
+        np.testing.assert_allclose(both.passes[name].scores, direct.scores, rtol=1e-5)
