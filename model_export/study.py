@@ -25,6 +25,7 @@ from model_export.evaluate import CONDITION_PRESENCE, CONDITIONS, GOOD_IOU
 SPLITS = ("train", "val", "test", "test-novel")
 TARGET_BAD_RECALL = 0.8  # the pick-unsafe MC threshold must flag this share of bad detections
 THRESHOLD_STEP = 0.01
+BUSY_RUN_S = 900  # a checkpoint newer than this may belong to a running job: do not resume it
 MIN_BAD_FOR_CLAIMS = 20  # fewer bad detections than this: AUROC and threshold are indicative
 
 
@@ -345,6 +346,10 @@ def train_missing(
             continue
         if path is not None and path != args.runs / key / "last.pt":
             continue  # an explicit, partial checkpoint elsewhere: evaluate it as it is
+        if path is not None and time.time() - path.stat().st_mtime < BUSY_RUN_S:
+            print(f"[study] {key}: {path} was written in the last {BUSY_RUN_S // 60} min; "
+                  "a training run seems active, not resuming it", flush=True)  # fmt: skip
+            continue
         argv = training_argv(key, args, reference)
         print(f"[study] training {key}: mmrnet {' '.join(argv)}", flush=True)
         if cli_main(argv) != 0:
@@ -1407,14 +1412,16 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--train-profile", help="mmrnet train --profile for --train (cpu, gpu)")
     parser.add_argument("--train-steps", type=int, help="mmrnet train --steps for --train")
     parser.add_argument("--time-budget", type=float, help="minutes per training run (--train)")
-    parser.add_argument("--seed", type=int, help="training seed (default: the reference run's, 0)")
     parser.add_argument(
-        "--limit", type=int, help="evaluate only the first N scenes of each split (default all)"
+        "--seed", type=int, help="training seed for --train (unset: the reference run's, else 0)"
+    )
+    parser.add_argument(
+        "--limit", type=int, help="evaluate only the first N scenes of each split (unset: all)"
     )
     parser.add_argument(
         "--train-scenes",
         type=int,
-        help="scenes of the train split for the MC-by-split table (default --limit, else 300)",
+        help="scenes of the train split for the MC-by-split table (unset: --limit, else 300)",
     )
     parser.add_argument(
         "--fault-scenes", type=int, default=50, help="test scenes per sensor fault (0: skip)"
