@@ -44,16 +44,17 @@ def test_unimodal_pass_gives_the_present_modality_weight_exactly_one(present: in
         assert torch.equal(kept, f[present][name])
 
 
-def test_absent_modality_features_are_zero_and_its_input_is_ignored() -> None:
+def test_an_absent_modality_input_changes_nothing() -> None:
     model = build_model(ModelConfig(input_height=64, input_width=96)).eval()
-    rgb, depth = torch.randn(1, 3, 64, 96), torch.rand(1, 1, 64, 96)
+    model.roi_heads.score_thresh = 0.0
+    rgb = torch.randn(1, 3, 64, 96)
     rgb_only = torch.tensor([[1.0, 0.0]])
     with torch.no_grad():
-        a = model.extract(rgb, depth, rgb_only)
-        b = model.extract(rgb, torch.rand(1, 1, 64, 96), rgb_only)
-    for name in a[1]:
-        assert not a[1][name].any()
-        assert torch.equal(a[0][name], b[0][name])
+        a, _ = model(rgb, torch.rand(1, 1, 64, 96), rgb_only)
+        b, _ = model(rgb, torch.rand(1, 1, 64, 96) * 5, rgb_only)
+    assert len(a[0]["scores"]) > 0
+    for key in ("boxes", "scores", "masks"):
+        assert torch.equal(a[0][key], b[0][key])
 
 
 @pytest.mark.parametrize("variant", ["rgb", "depth", "concat", "gated"])
@@ -79,3 +80,21 @@ def test_every_variant_trains_a_step_with_finite_losses(variant: str) -> None:
     total.backward()
     grads = [p.grad for p in model.parameters() if p.grad is not None]
     assert grads and all(torch.isfinite(g).all() for g in grads)
+
+
+@pytest.mark.parametrize("variant", ["rgb", "depth", "concat", "gated"])
+def test_passes_sharing_one_extraction_equal_separate_runs(variant: str) -> None:
+    """The MC-scored call reuses one backbone run: each pass must equal its own full run."""
+    torch.manual_seed(0)
+    model = build_model(ModelConfig(variant=variant, input_height=64, input_width=96)).eval()
+    model.roi_heads.score_thresh = 0.0  # keep every detection, so the comparison is not empty
+    rgb, depth = torch.randn(1, 3, 64, 96), torch.rand(1, 1, 64, 96)
+    with torch.no_grad():
+        shared = model.extract(rgb, depth, torch.ones(1, 2))
+        for presence in ([1.0, 0.0], [0.0, 1.0], [1.0, 1.0]):
+            p = torch.tensor([presence])
+            from_shared, _, _ = model.detect(shared, p, (64, 96))
+            separate, _ = model(rgb, depth, p)
+            assert len(separate[0]["scores"]) > 0
+            for key in ("boxes", "scores", "masks"):
+                assert torch.allclose(from_shared[0][key], separate[0][key], atol=1e-5), key

@@ -87,17 +87,15 @@ class MMRNet(nn.Module):
     def extract(
         self, rgb: torch.Tensor, depth: torch.Tensor, presence: torch.Tensor
     ) -> list[Features]:
-        """Run each backbone once; an absent modality's features are zeroed.
+        """Run each backbone once, on zeros for an absent modality.
 
         rgb [B, 3, H, W], depth [B, 1, H, W], presence [B, 2] (rgb, depth) of 0/1.
         """
         inputs = {"rgb": rgb, "depth": depth}
-        out = []
-        for name, backbone in self.backbones.items():
-            p = presence[:, MODALITIES.index(name)][:, None, None, None]
-            feats = backbone(inputs[name] * p)
-            out.append(OrderedDict((k, v * p) for k, v in feats.items()))
-        return out
+        return [
+            backbone(inputs[name] * presence[:, MODALITIES.index(name), None, None, None])
+            for name, backbone in self.backbones.items()
+        ]
 
     def detect(
         self,
@@ -111,7 +109,15 @@ class MMRNet(nn.Module):
         Returns (detections, losses, gate weights per scale). Detection masks are
         box-frame probabilities [N, 1, 28, 28], not pasted into the image.
         """
-        fused, gate_weights = self.fusion(features, presence)
+        # Zeroing absent features here, not in extract, lets passes with different presence
+        # share one extraction: each pass sees exactly what a separate unimodal run would.
+        index = [MODALITIES.index(m) for m in self.config.modalities]
+        present = presence[:, index]
+        features = [
+            OrderedDict((k, v * present[:, i, None, None, None]) for k, v in f.items())
+            for i, f in enumerate(features)
+        ]
+        fused, gate_weights = self.fusion(features, present)
         pyramid = self.fpn(fused)
         batch = presence.shape[0]
         anchor_ref = next(iter(pyramid.values()))
