@@ -32,10 +32,9 @@ def trained(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
     assert main(["sim", "--out", str(data), "--split", "train", "--scenes", "4", "--seed", "3",
                  "--size", SIZE, "--workers", "1"]) == 0  # fmt: skip
     run = root / "run"
-    # 40 steps: enough that objectness scores stop tying, so top-k and NMS are well defined
-    # and ONNX parity can be checked tightly.
-    assert main(["train", "--data", str(data), "--val", str(data), "--out", str(run),
-                 "--profile", "tiny", "--size", SIZE, "--seed", "0", "--steps", "40"]) == 0  # fmt: skip
+    # 40 steps: enough that objectness scores stop tying, so top-k and NMS are well defined.
+    args = ["--data", str(data), "--val", str(data), "--out", str(run), "--profile", "tiny"]
+    assert main(["train", *args, "--size", SIZE, "--seed", "0", "--steps", "40"]) == 0
     onnx = root / "model.onnx"
     assert main(["export", "--checkpoint", str(run / "last.pt"), "--out", str(onnx)]) == 0
     return {"data": data, "run": run, "onnx": onnx, "root": root}

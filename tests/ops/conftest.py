@@ -52,9 +52,22 @@ def live_service(
     log = tmp_path_factory.mktemp("service") / "service.log"
     with log.open("wb") as out:
         proc = subprocess.Popen(
-            [sys.executable, "-m", "service.cli", "serve", "--model", str(model_path),
-             "--host", "127.0.0.1", "--port", str(port)],
-            cwd=REPO, env=service_env(), stdout=out, stderr=subprocess.STDOUT,
+            [
+                sys.executable,
+                "-m",
+                "service.cli",
+                "serve",
+                "--model",
+                str(model_path),
+                "--host",
+                "127.0.0.1",
+                "--port",
+                str(port),
+            ],
+            cwd=REPO,
+            env=service_env(),
+            stdout=out,
+            stderr=subprocess.STDOUT,
         )
     url = f"http://127.0.0.1:{port}"
     try:
@@ -66,5 +79,3 @@ def live_service(
         yield LiveService(url, port, log)
     finally:
         stop(proc)
-
-

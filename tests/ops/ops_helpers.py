@@ -20,8 +20,22 @@ PROMETHEUS_BUILTIN = frozenset({"up", "ALERTS", "ALERTS_FOR_STATE", "scrape_dura
 TARGET_LABELS = frozenset({"job", "instance"})
 
 _KEYWORDS = frozenset(
-    {"by", "without", "on", "ignoring", "group_left", "group_right", "bool", "and", "or",
-     "unless", "offset", "inf", "nan", "atan2"}
+    {
+        "by",
+        "without",
+        "on",
+        "ignoring",
+        "group_left",
+        "group_right",
+        "bool",
+        "and",
+        "or",
+        "unless",
+        "offset",
+        "inf",
+        "nan",
+        "atan2",
+    }
 )
 
 
@@ -87,9 +101,7 @@ def selectors(expr: str) -> list[tuple[str, frozenset[str]]]:
     """(series name, label names matched) for every vector selector in a PromQL expression."""
     text = _strip(expr)
     text = re.sub(r"\[[^\]]*\]", "", text)  # range and subquery durations
-    text = re.sub(
-        r"\b(by|without|on|ignoring|group_left|group_right)\s*\([^)]*\)", " ", text
-    )
+    text = re.sub(r"\b(by|without|on|ignoring|group_left|group_right)\s*\([^)]*\)", " ", text)
     found: list[tuple[str, frozenset[str]]] = []
     token = re.compile(r"[A-Za-z_:][A-Za-z0-9_:]*")
     pos = 0
@@ -99,15 +111,16 @@ def selectors(expr: str) -> list[tuple[str, frozenset[str]]]:
         before = text[m.start() - 1] if m.start() else " "
         if before.isdigit() or before == "." or before == "$":  # 5m, 1e3, $var
             continue
-        rest = text[m.end():].lstrip()
+        rest = text[m.end() :].lstrip()
         if rest.startswith("(") or name.lower() in _KEYWORDS:  # function or aggregation
             continue
         labels: frozenset[str] = frozenset()
         if rest.startswith("{"):
             end = rest.index("}")
-            labels = frozenset(re.findall(r"([A-Za-z_][A-Za-z0-9_]*)\s*(?:=~|!~|!=|=)",
-                                          rest[1:end]))
-            pos = m.end() + (len(text[m.end():]) - len(rest)) + end + 1
+            labels = frozenset(
+                re.findall(r"([A-Za-z_][A-Za-z0-9_]*)\s*(?:=~|!~|!=|=)", rest[1:end])
+            )
+            pos = m.end() + (len(text[m.end() :]) - len(rest)) + end + 1
         found.append((name, labels))
     # bare {__name__=...} or {label=...} selectors without a name are not used here
     return found

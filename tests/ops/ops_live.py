@@ -80,8 +80,9 @@ class Sample:
 def service_env(**extra: str) -> dict[str, str]:
     """The environment for a service subprocess: none of the developer's MMRNET_* settings."""
     env = {k: v for k, v in os.environ.items() if not k.startswith("MMRNET_")}
-    env.update({"MMRNET_WARMUP_RUNS": "1", "MMRNET_INTRA_OP_THREADS": "2",
-                "MMRNET_LOG_LEVEL": "warning"})
+    env.update(
+        {"MMRNET_WARMUP_RUNS": "1", "MMRNET_INTRA_OP_THREADS": "2", "MMRNET_LOG_LEVEL": "warning"}
+    )
     env.update(extra)
     return env
 
@@ -91,7 +92,8 @@ def post_segment(url: str, sample: Sample, request_id: str | None = None) -> dic
     import httpx
 
     headers = {"X-Request-ID": request_id} if request_id else {}
-    response = httpx.post(f"{url}/v1/segment", files=sample.multipart(), headers=headers,
-                          timeout=60)
+    response = httpx.post(
+        f"{url}/v1/segment", files=sample.multipart(), headers=headers, timeout=60
+    )
     assert response.status_code == 200, response.text[:500]
     return json.loads(response.text)

@@ -30,7 +30,11 @@ def _alerts() -> list[dict[str, Any]]:
 
 def _promtool(promtool: str, *args: str) -> subprocess.CompletedProcess[str]:
     return subprocess.run(
-        [promtool, *args], capture_output=True, text=True, timeout=120, check=False,
+        [promtool, *args],
+        capture_output=True,
+        text=True,
+        timeout=120,
+        check=False,
         cwd=ALERTS.parent,
     )
 

@@ -16,8 +16,14 @@ from ops_live import LiveService, Sample, post_segment
 REPO = Path(__file__).resolve().parents[2]
 ARTIFACTS = REPO / "test-artifacts"
 CHROMIUM_ARGS = [
-    "--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
-    "--disable-background-networking", "--disable-component-update", "--disable-sync",
+    "--headless",
+    "--no-sandbox",
+    "--disable-gpu",
+    "--disable-quic",
+    "--no-first-run",
+    "--disable-background-networking",
+    "--disable-component-update",
+    "--disable-sync",
 ]
 
 
@@ -43,22 +49,37 @@ def browser() -> Iterator[Any]:
 
 
 def _dataset_length(page: Any, chart: str, index: int = 0) -> int:
-    return int(page.evaluate(
-        f"window.mmrnetDashboard.charts.{chart}.data.datasets[{index}].data.length"))
+    return int(
+        page.evaluate(f"window.mmrnetDashboard.charts.{chart}.data.datasets[{index}].data.length")
+    )
 
 
 def test_dashboard_live(browser: Any, live_service: LiveService, sample: Sample) -> None:
     post_segment(live_service.url, sample)  # something in the window before the page opens
     page = browser.new_page(viewport={"width": 1400, "height": 1000})
     problems: list[str] = []
-    page.on("console", lambda m: problems.append(f"console.{m.type}: {m.text}")
-            if m.type in ("error", "warning") else None)
+    page.on(
+        "console",
+        lambda m: (
+            problems.append(f"console.{m.type}: {m.text}")
+            if m.type in ("error", "warning")
+            else None
+        ),
+    )
     page.on("pageerror", lambda exc: problems.append(f"page error: {exc}"))
     page.on("requestfailed", lambda r: problems.append(f"request failed: {r.url}"))
-    page.on("request", lambda r: problems.append(f"off-service request: {r.url}")
-            if not r.url.startswith((live_service.url, "data:", "blob:")) else None)
-    page.on("response", lambda r: problems.append(f"HTTP {r.status}: {r.url}")
-            if r.status >= 400 else None)
+    page.on(
+        "request",
+        lambda r: (
+            problems.append(f"off-service request: {r.url}")
+            if not r.url.startswith((live_service.url, "data:", "blob:"))
+            else None
+        ),
+    )
+    page.on(
+        "response",
+        lambda r: problems.append(f"HTTP {r.status}: {r.url}") if r.status >= 400 else None,
+    )
 
     page.goto(f"{live_service.url}/dashboard", wait_until="load", timeout=30_000)
     page.wait_for_selector("[data-testid=gallery-card]", timeout=20_000)
@@ -77,11 +98,13 @@ def test_dashboard_live(browser: Any, live_service: LiveService, sample: Sample)
     assert _dataset_length(page, "mc") == _dataset_length(page, "latency")
     page.wait_for_function(  # its overlay thumbnail loaded
         f"""document.querySelector('[data-id="{request_id}"] img')?.naturalWidth > 0""",
-        timeout=20_000)
+        timeout=20_000,
+    )
 
     card.click()
     page.wait_for_function(
-        f"document.getElementById('detail-id').textContent === '{request_id}'", timeout=20_000)
+        f"document.getElementById('detail-id').textContent === '{request_id}'", timeout=20_000
+    )
     rows = page.locator("[data-testid=object-row]")
     assert rows.count() == body["n_objects"]
     unsafe_rows = page.locator("[data-testid=object-row].row-unsafe")
@@ -89,7 +112,8 @@ def test_dashboard_live(browser: Any, live_service: LiveService, sample: Sample)
     if body["n_unsafe"]:
         assert unsafe_rows.first.locator("td.why li").count() >= 1  # says why
     detail_gates = page.evaluate(
-        "window.mmrnetDashboard.state.detail && window.mmrnetDashboard.state.detail.gate_weights")
+        "window.mmrnetDashboard.state.detail && window.mmrnetDashboard.state.detail.gate_weights"
+    )
     if detail_gates is not None:
         h, w = len(detail_gates[0]), len(detail_gates[0][0])
         assert _dataset_length(page, "rgb") == h * w
@@ -107,8 +131,12 @@ def test_dashboard_live(browser: Any, live_service: LiveService, sample: Sample)
 def test_dashboard_static_assets_are_served(live_service: LiveService) -> None:
     from ops_live import http_get
 
-    for path in ("/dashboard", "/dashboard/static/app.js", "/dashboard/static/style.css",
-                 "/dashboard/static/vendor/chart.umd.min.js",
-                 "/dashboard/static/vendor/chartjs-chart-matrix.min.js"):
+    for path in (
+        "/dashboard",
+        "/dashboard/static/app.js",
+        "/dashboard/static/style.css",
+        "/dashboard/static/vendor/chart.umd.min.js",
+        "/dashboard/static/vendor/chartjs-chart-matrix.min.js",
+    ):
         status, body = http_get(f"{live_service.url}{path}")
         assert status == 200 and body, path

@@ -35,9 +35,7 @@ def _panels(dash: dict[str, Any]) -> Iterator[dict[str, Any]]:
 
 def _targets(dash: dict[str, Any]) -> list[tuple[str, dict[str, Any]]]:
     return [
-        (panel["title"], target)
-        for panel in _panels(dash)
-        for target in panel.get("targets", [])
+        (panel["title"], target) for panel in _panels(dash) for target in panel.get("targets", [])
     ]
 
 
@@ -59,8 +57,7 @@ def test_dashboard_provider_points_at_the_dashboard_folder() -> None:
     assert provider["options"]["path"] == "/etc/grafana/dashboards"
     compose = yaml.safe_load((GRAFANA.parents[1] / "docker-compose.yml").read_text())
     volumes = compose["services"]["grafana"]["volumes"]
-    assert any(v.startswith("./docker/grafana/dashboards:/etc/grafana/dashboards")
-               for v in volumes)
+    assert any(v.startswith("./docker/grafana/dashboards:/etc/grafana/dashboards") for v in volumes)
 
 
 def test_dashboard_structure() -> None:
@@ -98,9 +95,14 @@ def test_dashboard_covers_the_issue() -> None:
         assert all(t.get("format") == "heatmap" for t in panel["targets"])
         assert panel["options"]["calculate"] is False  # buckets come from Prometheus
     used = {m for _, t in _targets(dash) for m in metric_names(t["expr"])}
-    for name in ("mmrnet_unsafe_objects_total", "mmrnet_objects_total",
-                 "mmrnet_segment_mode_total", "mmrnet_modality_unavailable_total",
-                 "mmrnet_request_duration_seconds_bucket", "mmrnet_requests_total"):
+    for name in (
+        "mmrnet_unsafe_objects_total",
+        "mmrnet_objects_total",
+        "mmrnet_segment_mode_total",
+        "mmrnet_modality_unavailable_total",
+        "mmrnet_request_duration_seconds_bucket",
+        "mmrnet_requests_total",
+    ):
         assert name in used, name
 
 
@@ -127,16 +129,23 @@ def test_dashboard_queries_parse(promtool: str, tmp_path: Path) -> None:
     ]
     path = tmp_path / "grafana_queries.yml"
     path.write_text(yaml.safe_dump({"groups": [{"name": "grafana", "rules": rules}]}))
-    result = subprocess.run([promtool, "check", "rules", str(path)], capture_output=True,
-                            text=True, timeout=60, check=False)
+    result = subprocess.run(
+        [promtool, "check", "rules", str(path)],
+        capture_output=True,
+        text=True,
+        timeout=60,
+        check=False,
+    )
     assert result.returncode == 0, result.stdout + result.stderr
 
 
 @pytest.mark.parametrize(
     ("expr", "names"),
     [
-        ('sum by (kind, le) (rate(mmrnet_image_mc_score_bucket{kind="box"}[5m]))',
-         {"mmrnet_image_mc_score_bucket"}),
+        (
+            'sum by (kind, le) (rate(mmrnet_image_mc_score_bucket{kind="box"}[5m]))',
+            {"mmrnet_image_mc_score_bucket"},
+        ),
         ("a / on (job) group_left b > 0.5 and c offset 5m", {"a", "b", "c"}),
         ('histogram_quantile(0.95, x{le=~"1e3"}) > 1e-3', {"x"}),
         ('up{job="mmrnet", instance=~"$instance"} == 0', {"up"}),

@@ -45,9 +45,17 @@ def exposition_families(text: str) -> dict[str, str]:
 
 def test_smoke_script_passes(live_service: LiveService, sample: Sample) -> None:
     result = subprocess.run(
-        ["bash", str(REPO / "scripts" / "smoke.sh"), live_service.url, str(sample.rgb),
-         str(sample.depth)],
-        capture_output=True, text=True, timeout=180, check=False,
+        [
+            "bash",
+            str(REPO / "scripts" / "smoke.sh"),
+            live_service.url,
+            str(sample.rgb),
+            str(sample.depth),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=180,
+        check=False,
         env={**os.environ, "SMOKE_READY_TIMEOUT": "30"},
     )
     assert result.returncode == 0, result.stdout + result.stderr
@@ -58,27 +66,43 @@ def test_smoke_script_fails_on_a_dead_service(sample: Sample) -> None:
     url = f"http://127.0.0.1:{free_port()}"  # nothing listens there
     result = subprocess.run(
         ["bash", str(REPO / "scripts" / "smoke.sh"), url, str(sample.rgb), str(sample.depth)],
-        capture_output=True, text=True, timeout=60, check=False,
+        capture_output=True,
+        text=True,
+        timeout=60,
+        check=False,
     )
     assert result.returncode != 0
     assert "FAIL" in result.stderr
 
 
 def test_smoke_script_usage() -> None:
-    result = subprocess.run(["bash", str(REPO / "scripts" / "smoke.sh")], capture_output=True,
-                            text=True, timeout=10, check=False)
+    result = subprocess.run(
+        ["bash", str(REPO / "scripts" / "smoke.sh")],
+        capture_output=True,
+        text=True,
+        timeout=10,
+        check=False,
+    )
     assert result.returncode == 2 and "usage" in result.stderr
 
 
 def test_container_healthcheck(live_service: LiveService) -> None:
     """docker/healthcheck.py (the image's HEALTHCHECK) against the real service."""
     script = str(REPO / "docker" / "healthcheck.py")
-    ok = subprocess.run([sys.executable, script], timeout=30, check=False,
-                        env={**os.environ, "MMRNET_PORT": str(live_service.port)})
+    ok = subprocess.run(
+        [sys.executable, script],
+        timeout=30,
+        check=False,
+        env={**os.environ, "MMRNET_PORT": str(live_service.port)},
+    )
     assert ok.returncode == 0
-    down = subprocess.run([sys.executable, script], timeout=30, check=False,
-                          capture_output=True,
-                          env={**os.environ, "MMRNET_PORT": str(free_port())})
+    down = subprocess.run(
+        [sys.executable, script],
+        timeout=30,
+        check=False,
+        capture_output=True,
+        env={**os.environ, "MMRNET_PORT": str(free_port())},
+    )
     assert down.returncode == 1
 
 
@@ -91,9 +115,7 @@ def test_metrics_match_the_contract(live_service: LiveService, sample: Sample) -
         assert families.get(metric.name) == metric.type, (metric.name, families.get(metric.name))
 
 
-def test_queries_name_series_the_service_exports(
-    live_service: LiveService, sample: Sample
-) -> None:
+def test_queries_name_series_the_service_exports(live_service: LiveService, sample: Sample) -> None:
     """Every series in the Grafana dashboard and the alert rules is in the real /metrics."""
     post_segment(live_service.url, sample)
     status, body = http_get(f"{live_service.url}/metrics")
@@ -101,8 +123,11 @@ def test_queries_name_series_the_service_exports(
     families = exposition_families(body.decode())
     exported: set[str] = set()
     for name, kind in families.items():
-        exported |= {name, f"{name}_bucket", f"{name}_sum", f"{name}_count"} \
-            if kind == "histogram" else {name}
+        exported |= (
+            {name, f"{name}_bucket", f"{name}_sum", f"{name}_count"}
+            if kind == "histogram"
+            else {name}
+        )
     builtin = {"up", "ALERTS", "ALERTS_FOR_STATE"}
     rules = [r for g in yaml.safe_load(ALERTS.read_text())["groups"] for r in g["rules"]]
     records = {r["record"] for r in rules if "record" in r}
@@ -129,21 +154,29 @@ def prometheus(
     config = {
         "global": {"scrape_interval": "1s", "scrape_timeout": "1s", "evaluation_interval": "1s"},
         "rule_files": ["alerts.yml"],
-        "scrape_configs": [{
-            "job_name": "mmrnet",  # the job name the alert rules select
-            "metrics_path": "/metrics",
-            "static_configs": [{"targets": [f"127.0.0.1:{live_service.port}"]}],
-        }],
+        "scrape_configs": [
+            {
+                "job_name": "mmrnet",  # the job name the alert rules select
+                "metrics_path": "/metrics",
+                "static_configs": [{"targets": [f"127.0.0.1:{live_service.port}"]}],
+            }
+        ],
     }
     (work / "prometheus.yml").write_text(yaml.safe_dump(config))
     port = free_port()
     log = work / "prometheus.log"
     with log.open("wb") as out:
         proc = subprocess.Popen(
-            [binary, f"--config.file={work / 'prometheus.yml'}",
-             f"--storage.tsdb.path={work / 'data'}", f"--web.listen-address=127.0.0.1:{port}",
-             "--storage.tsdb.retention.time=1h"],
-            cwd=work, stdout=out, stderr=subprocess.STDOUT,
+            [
+                binary,
+                f"--config.file={work / 'prometheus.yml'}",
+                f"--storage.tsdb.path={work / 'data'}",
+                f"--web.listen-address=127.0.0.1:{port}",
+                "--storage.tsdb.retention.time=1h",
+            ],
+            cwd=work,
+            stdout=out,
+            stderr=subprocess.STDOUT,
         )
     url = f"http://127.0.0.1:{port}"
     try:
@@ -195,25 +228,37 @@ def test_prometheus_scrapes_the_service(
         post_segment(live_service.url, sample)
 
     def counted() -> float:
-        result = prom_api(prometheus, "query",
-                          query='sum(mmrnet_segment_mode_total{job="mmrnet", mode="fused"})')
+        result = prom_api(
+            prometheus, "query", query='sum(mmrnet_segment_mode_total{job="mmrnet", mode="fused"})'
+        )
         total = float(result["result"][0]["value"][1]) if result["result"] else 0.0
         return total if total >= before + sent else 0.0
 
     wait_for(counted, 30, f"{sent} more fused requests in Prometheus")
 
     names = set(prom_api(prometheus, "label/__name__/values"))
-    for series in ("mmrnet_requests_total", "mmrnet_request_duration_seconds_bucket",
-                   "mmrnet_stage_duration_seconds_bucket", "mmrnet_image_mc_score_bucket",
-                   "mmrnet_object_mc_score_bucket", "mmrnet_objects_total",
-                   "mmrnet_requests_in_flight", "mmrnet_model_info"):
+    for series in (
+        "mmrnet_requests_total",
+        "mmrnet_request_duration_seconds_bucket",
+        "mmrnet_stage_duration_seconds_bucket",
+        "mmrnet_image_mc_score_bucket",
+        "mmrnet_object_mc_score_bucket",
+        "mmrnet_objects_total",
+        "mmrnet_requests_in_flight",
+        "mmrnet_model_info",
+    ):
         assert series in names, series
 
     info = prom_api(prometheus, "query", query='mmrnet_model_info{job="mmrnet"}')["result"]
     assert info and info[0]["metric"]["name"]
-    p95 = prom_api(prometheus, "query", query=(
-        'histogram_quantile(0.95, sum by (le) (rate(mmrnet_request_duration_seconds_bucket'
-        '{job="mmrnet", endpoint="/v1/segment"}[1m])))'))["result"]
+    p95 = prom_api(
+        prometheus,
+        "query",
+        query=(
+            "histogram_quantile(0.95, sum by (le) (rate(mmrnet_request_duration_seconds_bucket"
+            '{job="mmrnet", endpoint="/v1/segment"}[1m])))'
+        ),
+    )["result"]
     assert p95, "no segment latency in Prometheus"
 
 
@@ -233,5 +278,9 @@ def test_prometheus_evaluates_the_alert_rules(prometheus: str) -> None:
     bad = [(r["name"], r["health"], r.get("lastError")) for r in rules if r["health"] != "ok"]
     assert bad == []
     firing = prom_api(prometheus, "alerts")["alerts"]
-    assert not [a for a in firing if a["labels"]["alertname"] in
-                {"MMRNetTargetDown", "MMRNetTargetMissing"} and a["state"] == "firing"]
+    assert not [
+        a
+        for a in firing
+        if a["labels"]["alertname"] in {"MMRNetTargetDown", "MMRNetTargetMissing"}
+        and a["state"] == "firing"
+    ]
