@@ -281,7 +281,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from model_export.data.dataset import BinPickingDataset
-    from model_export.export import test_time_overrides
+    from model_export.export import file_sha256, test_time_overrides
 
     predictor, size, _, source = load_predictor(
         args.checkpoint, args.onnx, args.threads, test_time_overrides(args)
@@ -295,6 +295,7 @@ def run(args: argparse.Namespace) -> int:
         (args.out / f"detections_{root.name}.json").write_text(json.dumps(ev.detections))
     report = {
         "model": source,
+        "model_sha256": file_sha256(args.onnx) if args.onnx else None,
         "command": args.command_line,
         "score_threshold": args.score_threshold,
         "splits": {name: ev.summary() for name, ev in splits.items()},

@@ -66,8 +66,10 @@ def run(args: argparse.Namespace) -> int:
     export_onnx(model, args.out, passes, name, args.version)
     card = model_card(model, meta, args.checkpoint, args.out, name, args.version, passes)
     card_path = args.out.with_suffix(".json")
-    if card_path.exists():  # keep evaluation results of an earlier export of the same name
-        card["evaluation"] = json.loads(card_path.read_text()).get("evaluation", {})
+    if card_path.exists():  # keep an earlier evaluation only if it measured this very file
+        earlier = json.loads(card_path.read_text()).get("evaluation", {})
+        if earlier.get("model_sha256") == card["sha256"]:
+            card["evaluation"] = earlier
     if args.verify:
         card["onnx_parity"] = verify_parity(model, args.out, args.verify, args.verify_scenes)
         print(f"onnxruntime vs eager torch: {card['onnx_parity']}")
@@ -200,7 +202,7 @@ def model_card(
         "name": name,
         "version": version,
         "file": out.name,
-        "sha256": hashlib.sha256(out.read_bytes()).hexdigest(),
+        "sha256": file_sha256(out),
         "size_mib": round(out.stat().st_size / 2**20, 2),
         "variant": model.config.variant,
         "dynamic_ensemble": settings.get("dynamic_ensemble"),
@@ -216,10 +218,17 @@ def model_card(
             "batch_size": settings.get("batch_size"),
             "seed": settings.get("seed"),
             "wall_time_s": round(meta.get("elapsed_s", 0.0)),
+            # False for a snapshot of a run still in progress (its schedule not finished).
+            "complete": meta.get("step", 0) >= settings.get("steps", 0)
+            or meta.get("elapsed_s", 0.0) >= (settings.get("time_budget_s") or float("inf")),
             "hardware": meta.get("hardware"),
         },
         "evaluation": {},
     }
+
+
+def file_sha256(path: Path) -> str:
+    return hashlib.sha256(path.read_bytes()).hexdigest()
 
 
 def write_card(card: dict[str, Any], path: Path) -> None:
@@ -242,7 +251,8 @@ def render_card(card: dict[str, Any]) -> str:
         f"- Training command: `{t['command']}`",
         f"- Data: {json.dumps(t['data'])}; {t['train_scenes']} training scenes",
         f"- Steps: {t['steps']} x batch {t['batch_size']}, seed {t['seed']}, "
-        f"wall time {t['wall_time_s'] / 3600:.2f} h on {t['hardware']}",
+        f"wall time {t['wall_time_s'] / 3600:.2f} h on {t['hardware']}"
+        + ("" if t.get("complete", True) else " (a snapshot: the run's schedule was not finished)"),
         f"- sha256: `{card['sha256']}`",
         f"- onnxruntime vs eager torch: {json.dumps(card.get('onnx_parity'))}",
         "",
@@ -252,6 +262,8 @@ def render_card(card: dict[str, Any]) -> str:
     evaluation = card.get("evaluation") or {}
     if not evaluation:
         lines.append("Not evaluated yet.")
+    else:
+        lines += [f"Command: `{evaluation['command']}`", ""]
     for split, result in evaluation.get("splits", {}).items():
         lines += [
             f"### {split} ({result['num_scenes']} scenes)",

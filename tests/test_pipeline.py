@@ -22,7 +22,7 @@ from model_export.training import load_checkpoint  # noqa: E402
 from service.cli import main  # noqa: E402
 
 SIZE = "96x128"
-MARGIN = 0.31  # the model's score threshold (0.3) plus a margin
+MARGIN = 0.06  # the parity export's score threshold (0.05) plus a margin
 
 
 @pytest.fixture(scope="module")
@@ -75,8 +75,12 @@ def test_export_writes_card_and_metadata(trained: dict[str, Path]) -> None:
 def test_onnx_matches_eager_torch_on_generated_scenes(
     trained: dict[str, Path], condition: str
 ) -> None:
-    model, _ = load_checkpoint(trained["run"] / "last.pt")
-    eager, onnx = TorchPredictor(model), OnnxPredictor(trained["onnx"])
+    # A low score threshold, so that even the barely trained model's RGB-off pass has detections.
+    model, _ = load_checkpoint(trained["run"] / "last.pt", {"score_threshold": 0.05})
+    path = trained["root"] / "parity.onnx"
+    if not path.exists():
+        export_onnx(model, path, ("fused", "rgb", "depth"), "parity", "0")
+    eager, onnx = TorchPredictor(model), OnnxPredictor(path)
     dataset = BinPickingDataset(trained["data"], (96, 128))
     presence = CONDITION_PRESENCE[condition]
     compared = 0
@@ -85,7 +89,7 @@ def test_onnx_matches_eager_torch_on_generated_scenes(
         a, b = eager(s.rgb, s.depth, presence), onnx(s.rgb, s.depth, presence)
         for name, det in a.passes.items():
             other = b.passes[name]
-            # Scores within float noise of the 0.3 threshold may fall either side of it.
+            # Scores within float noise of the threshold may fall either side of it.
             x, y = det.scores > MARGIN, other.scores > MARGIN
             assert x.sum() == y.sum()
             # A barely trained tiny model amplifies float32 differences (GroupNorm exports as
@@ -96,7 +100,7 @@ def test_onnx_matches_eager_torch_on_generated_scenes(
             np.testing.assert_allclose(det.masks[x], other.masks[y], atol=2e-2)
             compared += int(x.sum())
         np.testing.assert_allclose(a.gate_weights, b.gate_weights, atol=2e-3)
-    assert compared > 0  # an untrained model still returns detections at threshold 0.3
+    assert compared > 0
 
 
 def test_onnx_handles_an_image_without_detections(trained: dict[str, Path]) -> None:
@@ -124,5 +128,7 @@ def test_eval_writes_report_and_updates_the_card(trained: dict[str, Path]) -> No
     assert set(split["ap"]) == {"both", "rgb_off", "depth_off"}
     assert 0.0 <= split["ap"]["both"]["mask_ap"] <= 100.0
     assert (out / "eval.png").stat().st_size > 0
-    assert json.loads(card.read_text())["evaluation"]["splits"]["train"]["num_scenes"] == 4
+    evaluated = json.loads(card.read_text())
+    assert evaluated["evaluation"]["splits"]["train"]["num_scenes"] == 4
+    assert evaluated["evaluation"]["model_sha256"] == evaluated["sha256"]
     assert "## Evaluation" in card.with_suffix(".md").read_text()
