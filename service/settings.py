@@ -37,7 +37,9 @@ class Settings(BaseSettings):
     # Detections below this take no part in the response or MC; `mmrnet eval` uses the same
     # default, so offline MC figures describe what the service returns. None: the model's own.
     score_threshold: float | None = Field(0.5, ge=0, le=1)
-    mc_mask_threshold: float = Field(0.5, ge=0, le=1)
+    # From docs/study/report.md: the lowest threshold that flags >= 80% of bad detections on
+    # the validation split (`mmrnet study`); regenerate the study to re-derive it.
+    mc_mask_threshold: float = Field(0.72, ge=0, le=1)
     mc_box_threshold: float = Field(0.5, ge=0, le=1)
     # One modality left: "unsafe" marks every object unsafe (conservative); "score" keeps
     # objects whose detection score reaches degraded_score_threshold.
