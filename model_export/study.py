@@ -360,39 +360,6 @@ def train_missing(
 
 
 # -- evaluation -----------------------------------------------------------------------------------
-class ExactPassPredictor:
-    """Runs each pass as its own call with its own presence.
-
-    ``TorchPredictor`` extracts features once with the full presence and relies on the fusion
-    to drop an absent modality; only the gated fusion does that (masked softmax). For concat
-    fusion the unimodal passes would still see both modalities, so they are run separately.
-    """
-
-    def __init__(self, fused_only) -> None:
-        self.inner = fused_only
-
-    def __call__(self, rgb: np.ndarray, depth: np.ndarray, presence: np.ndarray):
-        from model_export.predict import pass_presences
-        from service.inference.session import ModelOutput
-
-        passes, gates = {}, None
-        for name, p in pass_presences(presence.astype(np.float32)).items():
-            pred = self.inner(rgb, depth, p)
-            passes[name] = pred.passes["fused"]
-            if name == "fused":
-                gates = pred.gate_weights
-        return ModelOutput(passes, gates)
-
-
-def make_predictor(model):
-    """A predictor whose unimodal passes are exact for this model's fusion."""
-    from model_export.predict import TorchPredictor
-
-    if model.config.variant == "concat":
-        return ExactPassPredictor(TorchPredictor(model, passes=("fused",)))
-    return TorchPredictor(model)
-
-
 def split_limit(split: str, args: argparse.Namespace) -> int | None:
     if split == "train":
         return args.train_scenes or args.limit or 300
@@ -554,6 +521,7 @@ def evaluate_variant(
     and gate maps (written into ``study``)."""
     from model_export.data.dataset import BinPickingDataset
     from model_export.evaluate import evaluate_split
+    from model_export.predict import TorchPredictor
     from model_export.training import load_checkpoint
 
     t0 = time.monotonic()
@@ -566,7 +534,7 @@ def evaluate_variant(
     de = info["dynamic_ensemble"]
     if de is not None and expected.variant == "gated" and bool(de) != expected.dynamic_ensemble:
         warnings.append(f"trained with dynamic_ensemble={de}, expected {expected.dynamic_ensemble}")
-    predictor = make_predictor(model)
+    predictor = TorchPredictor(model)
     size = (model.config.input_height, model.config.input_width)
     splits = SPLITS if key == "default" else ("test", "test-novel")
     evaluations, records = {}, {}

@@ -296,7 +296,6 @@ def test_concat_passes_are_truly_unimodal() -> None:
     torch = pytest.importorskip("torch")
     from model_export.model import ModelConfig, build_model
     from model_export.predict import TorchPredictor
-    from model_export.study import make_predictor
 
     torch.manual_seed(0)
     model = build_model(ModelConfig(variant="concat", input_height=64, input_width=96)).eval()
@@ -304,7 +303,7 @@ def test_concat_passes_are_truly_unimodal() -> None:
     rng = np.random.default_rng(0)
     rgb = rng.standard_normal((3, 64, 96)).astype(np.float32)
     depth = rng.random((1, 64, 96)).astype(np.float32)
-    both = make_predictor(model)(rgb, depth, np.array([1, 1], np.float32))
+    both = TorchPredictor(model)(rgb, depth, np.array([1, 1], np.float32))
     fused_only = TorchPredictor(model, passes=("fused",))
     for name, presence in (("depth", [0, 1]), ("rgb", [1, 0])):
         direct = fused_only(rgb, depth, np.array(presence, np.float32)).passes["fused"]
