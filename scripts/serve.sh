@@ -9,4 +9,7 @@ if [ ! -x "$VENV/bin/python" ]; then
 fi
 "$VENV/bin/python" -m pip install -q --upgrade pip
 "$VENV/bin/python" -m pip install -q .
+# A non-editable install cannot see the repository: point it at the bundled model and dashboard.
+export MMRNET_MODEL_PATH=${MMRNET_MODEL_PATH:-$PWD/models/mmrnet_default.onnx}
+export MMRNET_DASHBOARD_DIR=${MMRNET_DASHBOARD_DIR:-$PWD/dashboard}
 exec "$VENV/bin/mmrnet" serve "$@"
