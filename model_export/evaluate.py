@@ -131,6 +131,7 @@ def evaluate_split(
     from tqdm import tqdm
 
     from service.perception.consistency import mc_scores
+    from service.perception.masks import rle_for_pycocotools
 
     results: dict[str, list[dict[str, Any]]] = {c: [] for c in CONDITIONS}
     records: list[dict[str, Any]] = []
@@ -160,8 +161,8 @@ def evaluate_split(
             if value is not None:
                 image_mc[kind].append(value)
         gts = gt_by_image[sample.image_id]
-        gt_rles = [_bytes_rle(a["segmentation"]) for a in gts]
-        fused_bytes = [_bytes_rle(r) for r in fused_rles]
+        gt_rles = [rle_for_pycocotools(a["segmentation"]) for a in gts]
+        fused_bytes = [rle_for_pycocotools(r) for r in fused_rles]
         if fused_bytes and gt_rles:
             iou_gt = np.asarray(mask_utils.iou(fused_bytes, gt_rles, [0] * len(gt_rles)))
             iou_gt = iou_gt.reshape(len(fused_bytes), len(gt_rles))
@@ -188,14 +189,6 @@ def evaluate_split(
             )
     ap = {c: coco_ap(dataset, results[c]) for c in CONDITIONS}
     return SplitEvaluation(name, len(dataset), ap, summarize_mc(records, image_mc), records)
-
-
-def _bytes_rle(rle: dict) -> dict:
-    counts = rle["counts"]
-    return {
-        "size": rle["size"],
-        "counts": counts.encode("ascii") if isinstance(counts, str) else counts,
-    }
 
 
 def _mean(values: list[float]) -> float | None:

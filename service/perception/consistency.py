@@ -22,6 +22,8 @@ from typing import Any, TypeAlias
 import numpy as np
 from pycocotools import mask as mask_utils
 
+from service.perception.masks import rle_for_pycocotools
+
 MATCH_IOU_THRESHOLD = 0.3
 """IoUs at or below this are "non-matched" and dropped (the paper's NMS-style 30%)."""
 
@@ -51,12 +53,7 @@ def _to_rles(masks: Masks) -> list[RLE]:
         if len(masks) == 0:
             return []
         return mask_utils.encode(np.asfortranarray(masks.transpose(1, 2, 0).astype(np.uint8)))
-    # pycocotools wants bytes counts; JSON round trips give str.
-    return [
-        {"size": list(r["size"]), "counts": c.encode("ascii") if isinstance(c, str) else c}
-        for r in masks
-        for c in (r["counts"],)
-    ]
+    return [rle_for_pycocotools(r) for r in masks]
 
 
 def mask_iou(source: Masks, target: Masks) -> np.ndarray:

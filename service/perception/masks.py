@@ -61,15 +61,18 @@ def encode_rle(masks: np.ndarray) -> list[dict]:
     return rles
 
 
+def rle_for_pycocotools(rle: dict) -> dict:
+    """An RLE with ``counts`` as bytes, as pycocotools wants (JSON round trips give str)."""
+    counts = rle["counts"]
+    return {
+        "size": list(rle["size"]),
+        "counts": counts.encode("ascii") if isinstance(counts, str) else counts,
+    }
+
+
 def decode_rle(rles: list[dict]) -> np.ndarray:
     """COCO RLEs (``counts`` str or bytes) -> bool [N, H, W]."""
     if not rles:
         return np.zeros((0, 0, 0), dtype=bool)
-    fixed = [
-        {
-            **r,
-            "counts": r["counts"].encode("ascii") if isinstance(r["counts"], str) else r["counts"],
-        }
-        for r in rles
-    ]
+    fixed = [rle_for_pycocotools(r) for r in rles]
     return mask_utils.decode(fixed).transpose(2, 0, 1).astype(bool)
