@@ -10,12 +10,14 @@ process trains on its shard through PyTorch DDP.
 from __future__ import annotations
 
 import argparse
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 
 @dataclass(frozen=True)
 class Profile:
+    """A training schedule: how long, how big, how often to validate and checkpoint."""
+
     steps: int
     batch_size: int
     lr: float
@@ -71,6 +73,14 @@ def run(args: argparse.Namespace) -> int:
     from model_export.training import Trainer, TrainSettings
 
     profile = PROFILES[args.profile]
+    steps = args.steps or profile.steps
+    schedule = replace(
+        profile,
+        steps=steps,
+        batch_size=args.batch_size or profile.batch_size,
+        lr=args.lr or profile.lr,
+        warmup=min(profile.warmup, max(steps // 10, 1)),
+    )
     height, width = (int(v) for v in args.size.lower().split("x"))
     settings = TrainSettings(
         data=args.data,
@@ -78,14 +88,7 @@ def run(args: argparse.Namespace) -> int:
         out=args.out,
         variant=args.variant,
         profile=args.profile,
-        steps=args.steps or profile.steps,
-        batch_size=args.batch_size or profile.batch_size,
-        lr=args.lr or profile.lr,
-        warmup=min(profile.warmup, max((args.steps or profile.steps) // 10, 1)),
-        val_every=profile.val_every,
-        val_scenes=profile.val_scenes,
-        checkpoint_every=profile.checkpoint_every,
-        loader_workers=profile.loader_workers,
+        schedule=schedule,
         dynamic_ensemble=not args.no_dynamic_ensemble,
         condition_probs=tuple(args.condition_probs),
         size=(height, width),

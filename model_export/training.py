@@ -20,6 +20,7 @@ from model_export.data.dataset import BinPickingDataset, Sample
 from model_export.evaluate import CONDITIONS, evaluate_ap
 from model_export.model import ModelConfig, build_model
 from model_export.predict import TorchPredictor
+from model_export.train import Profile
 
 # The dynamic-ensemble conditions, as the presence of (rgb, depth).
 CONDITION_PRESENCE = {"both": (1.0, 1.0), "rgb_only": (1.0, 0.0), "depth_only": (0.0, 1.0)}
@@ -32,14 +33,7 @@ class TrainSettings:
     out: Path
     variant: str
     profile: str
-    steps: int
-    batch_size: int
-    lr: float
-    warmup: int
-    val_every: int
-    val_scenes: int
-    checkpoint_every: int
-    loader_workers: int
+    schedule: Profile
     dynamic_ensemble: bool
     condition_probs: tuple[float, float, float]
     size: tuple[int, int]
@@ -49,6 +43,12 @@ class TrainSettings:
     limit: int | None
     time_budget_s: float | None
     command: str
+
+    def record(self) -> dict[str, Any]:
+        """Flat, JSON-ready settings (schedule fields at top level) for run.json and checkpoints."""
+        fields = {k: v for k, v in asdict(self).items() if k != "schedule"}
+        fields.update(asdict(self.schedule))
+        return {k: str(v) if isinstance(v, Path) else v for k, v in fields.items()}
 
 
 def collate(
@@ -114,7 +114,7 @@ class Trainer:
         )
         self.model = build_model(self.config).to(self.device)
         self.optimizer = torch.optim.AdamW(
-            self.model.parameters(), lr=settings.lr, weight_decay=1e-4
+            self.model.parameters(), lr=settings.schedule.lr, weight_decay=1e-4
         )
         self.step = 0
         self.elapsed_s = 0.0
@@ -143,7 +143,7 @@ class Trainer:
         Driving the schedule by both lets a run on a slow or busy machine finish its
         learning-rate decay within the budget instead of stopping at a high rate.
         """
-        by_steps = self.step / self.s.steps
+        by_steps = self.step / self.s.schedule.steps
         if not self.s.time_budget_s:
             return by_steps
         return max(by_steps, self.elapsed_s / self.s.time_budget_s)
@@ -152,7 +152,7 @@ class Trainer:
     def fit(self) -> None:
         from tqdm import tqdm
 
-        s = self.s
+        s, sch = self.s, self.s.schedule
         data = AugmentedView(s.data, s.size, s.seed + self.step, s.limit)
         sampler = (
             DistributedSampler(data, seed=s.seed + self.step)
@@ -161,23 +161,23 @@ class Trainer:
         )
         loader = DataLoader(
             data,
-            batch_size=s.batch_size,
+            batch_size=sch.batch_size,
             sampler=sampler,
             collate_fn=collate,
-            num_workers=s.loader_workers,
-            persistent_workers=s.loader_workers > 0,
+            num_workers=sch.loader_workers,
+            persistent_workers=sch.loader_workers > 0,
             drop_last=True,
         )
-        val = BinPickingDataset(s.val, s.size, limit=s.val_scenes) if s.val else None
+        val = BinPickingDataset(s.val, s.size, limit=sch.val_scenes) if s.val else None
         self._write_run_info(len(data))
         bar = tqdm(
-            total=s.steps, initial=self.step, desc=f"train {s.variant}", disable=self.rank != 0
+            total=sch.steps, initial=self.step, desc=f"train {s.variant}", disable=self.rank != 0
         )
         self.model.train()
         started = time.monotonic()
         base_elapsed = self.elapsed_s
         batches = iter(loader)
-        while self.step < s.steps:
+        while self.step < sch.steps:
             rgb, depth, targets = next(batches)
             condition = self.draw_condition()
             losses = self._train_step(rgb, depth, targets, condition)
@@ -187,9 +187,9 @@ class Trainer:
             bar.set_postfix(loss=f"{losses['loss']:.3f}", cond=condition[:5])
             if self.rank == 0:
                 self._log({"step": self.step, "condition": condition, **losses})
-            if val is not None and (self.step % s.val_every == 0 or self.step == s.steps):
+            if val is not None and (self.step % sch.val_every == 0 or self.step == sch.steps):
                 self._validate(val)
-            if self.step % s.checkpoint_every == 0 or self.step == s.steps:
+            if self.step % sch.checkpoint_every == 0 or self.step == sch.steps:
                 self._save()
             if s.time_budget_s and self.elapsed_s >= s.time_budget_s:
                 if val is not None:
@@ -204,7 +204,7 @@ class Trainer:
     def _train_step(
         self, rgb: torch.Tensor, depth: torch.Tensor, targets: list[dict], condition: str
     ) -> dict[str, float]:
-        lr = cosine_lr(self.step, self.s.warmup, self.progress(), self.s.lr)
+        lr = cosine_lr(self.step, self.s.schedule.warmup, self.progress(), self.s.schedule.lr)
         for group in self.optimizer.param_groups:
             group["lr"] = lr
         presence = torch.tensor([CONDITION_PRESENCE[condition]] * len(targets))
@@ -250,9 +250,7 @@ class Trainer:
                 "train": dataset_info(self.s.data),
                 "val": dataset_info(self.s.val) if self.s.val else None,
             },
-            "settings": {
-                k: str(v) if isinstance(v, Path) else v for k, v in asdict(self.s).items()
-            },
+            "settings": self.s.record(),
             "model": self.config.to_dict(),
             "train_scenes": num_scenes,
             "hardware": hardware_description(self.device),
@@ -269,9 +267,7 @@ class Trainer:
             "step": self.step,
             "elapsed_s": self.elapsed_s,
             "config": self.config.to_dict(),
-            "settings": {
-                k: str(v) if isinstance(v, Path) else v for k, v in asdict(self.s).items()
-            },
+            "settings": self.s.record(),
             "condition_rng": self.condition_rng.bit_generator.state,
             "hardware": hardware_description(self.device),
         }
