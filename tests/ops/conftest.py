@@ -8,14 +8,13 @@ model has not been exported yet. Everything binds to 127.0.0.1 and every wait is
 from __future__ import annotations
 
 import shutil
-import subprocess
 import sys
 from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
 from ops_helpers import REPO
-from ops_live import SAMPLE_DIR, LiveService, Sample, free_port, service_env, stop, wait_until_ok
+from ops_live import SAMPLE_DIR, LiveService, Sample, free_port, running_server, service_env
 
 
 @pytest.fixture(scope="session")
@@ -50,32 +49,8 @@ def live_service(
     """The real service as a subprocess on a free loopback port (one for the whole session)."""
     port = free_port()
     log = tmp_path_factory.mktemp("service") / "service.log"
-    with log.open("wb") as out:
-        proc = subprocess.Popen(
-            [
-                sys.executable,
-                "-m",
-                "service.cli",
-                "serve",
-                "--model",
-                str(model_path),
-                "--host",
-                "127.0.0.1",
-                "--port",
-                str(port),
-            ],
-            cwd=REPO,
-            env=service_env(),
-            stdout=out,
-            stderr=subprocess.STDOUT,
-        )
     url = f"http://127.0.0.1:{port}"
-    try:
-        wait_until_ok(f"{url}/readyz", timeout_s=180, proc=proc)
-    except (RuntimeError, TimeoutError) as exc:
-        stop(proc)
-        pytest.fail(f"service did not start: {exc}\n{log.read_text(errors='replace')[-3000:]}")
-    try:
+    command = [sys.executable, "-m", "service.cli", "serve", "--model", str(model_path)]
+    command += ["--host", "127.0.0.1", "--port", str(port)]
+    with running_server("service", command, f"{url}/readyz", log, 180, REPO, service_env()):
         yield LiveService(url, port, log)
-    finally:
-        stop(proc)

@@ -9,9 +9,12 @@ import subprocess
 import time
 import urllib.error
 import urllib.request
+from collections.abc import Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 
+import pytest
 from ops_helpers import REPO
 
 SAMPLE_DIR = REPO / "tests" / "data" / "sample"
@@ -46,6 +49,33 @@ def wait_until_ok(url: str, timeout_s: float, proc: subprocess.Popen | None = No
             last = str(exc)
         time.sleep(0.5)
     raise TimeoutError(f"{url} not ready after {timeout_s:.0f} s ({last})")
+
+
+@contextmanager
+def running_server(
+    name: str,
+    command: list[str],
+    ready_url: str,
+    log: Path,
+    timeout_s: float,
+    cwd: Path,
+    env: dict[str, str] | None = None,
+) -> Iterator[subprocess.Popen]:
+    """Start ``command`` with output to ``log``, wait for ``ready_url``, stop it on exit.
+
+    A server that does not come up fails the test with the tail of its log.
+    """
+    with log.open("wb") as out:
+        proc = subprocess.Popen(command, cwd=cwd, env=env, stdout=out, stderr=subprocess.STDOUT)
+    try:
+        wait_until_ok(ready_url, timeout_s=timeout_s, proc=proc)
+    except (RuntimeError, TimeoutError) as exc:
+        stop(proc)
+        pytest.fail(f"{name} did not start: {exc}\n{log.read_text(errors='replace')[-3000:]}")
+    try:
+        yield proc
+    finally:
+        stop(proc)
 
 
 def stop(proc: subprocess.Popen) -> None:

@@ -31,8 +31,7 @@ from ops_live import (
     free_port,
     http_get,
     post_segment,
-    stop,
-    wait_until_ok,
+    running_server,
 )
 
 REPO = Path(__file__).resolve().parents[2]
@@ -164,30 +163,16 @@ def prometheus(
     }
     (work / "prometheus.yml").write_text(yaml.safe_dump(config))
     port = free_port()
-    log = work / "prometheus.log"
-    with log.open("wb") as out:
-        proc = subprocess.Popen(
-            [
-                binary,
-                f"--config.file={work / 'prometheus.yml'}",
-                f"--storage.tsdb.path={work / 'data'}",
-                f"--web.listen-address=127.0.0.1:{port}",
-                "--storage.tsdb.retention.time=1h",
-            ],
-            cwd=work,
-            stdout=out,
-            stderr=subprocess.STDOUT,
-        )
     url = f"http://127.0.0.1:{port}"
-    try:
-        wait_until_ok(f"{url}/-/ready", timeout_s=60, proc=proc)
-    except (RuntimeError, TimeoutError) as exc:
-        stop(proc)
-        pytest.fail(f"prometheus did not start: {exc}\n{log.read_text(errors='replace')[-3000:]}")
-    try:
+    command = [
+        binary,
+        f"--config.file={work / 'prometheus.yml'}",
+        f"--storage.tsdb.path={work / 'data'}",
+        f"--web.listen-address=127.0.0.1:{port}",
+        "--storage.tsdb.retention.time=1h",
+    ]
+    with running_server("prometheus", command, f"{url}/-/ready", work / "prometheus.log", 60, work):
         yield url
-    finally:
-        stop(proc)
 
 
 def prom_api(url: str, path: str, **params: str) -> Any:
