@@ -34,35 +34,56 @@ from service.perception.consistency import mc_scores  # noqa: E402
 from service.settings import Settings  # noqa: E402
 
 
-def load_scene(height: int, width: int) -> tuple[bytes, bytes]:
-    """The repo's sample scene resized to ``height`` x ``width``, as PNG bytes."""
+def load_scene(height: int, width: int, rgb_format: str = ".png") -> tuple[bytes, bytes]:
+    """The repo's sample scene resized to ``height`` x ``width``: RGB as ``rgb_format``
+    (".png" or ".jpg", quality 90), depth as 16-bit PNG."""
     d = REPO / "tests" / "data" / "sample"
     rgb = cv2.imread(str(d / "rgb.png"), cv2.IMREAD_COLOR)
     depth = cv2.imread(str(d / "depth.png"), cv2.IMREAD_UNCHANGED)
     rgb = cv2.resize(rgb, (width, height), interpolation=cv2.INTER_LINEAR)
     depth = cv2.resize(depth, (width, height), interpolation=cv2.INTER_NEAREST)
-    return cv2.imencode(".png", rgb)[1].tobytes(), cv2.imencode(".png", depth)[1].tobytes()
+    params = [cv2.IMWRITE_JPEG_QUALITY, 90] if rgb_format == ".jpg" else []
+    rgb_bytes = cv2.imencode(rgb_format, rgb, params)[1].tobytes()
+    return rgb_bytes, cv2.imencode(".png", depth)[1].tobytes()
 
 
-def bench_overhead(model: OnnxModel, settings: Settings, reps: int) -> dict[str, float]:
-    rgb, depth = load_scene(480, 640)
+def bench_overhead(model: OnnxModel, settings: Settings, reps: int) -> dict[str, dict]:
+    """Stage medians of a 480x640 request, per RGB upload format (interleaved runs)."""
+    uploads = {fmt: load_scene(480, 640, fmt) for fmt in (".png", ".jpg")}
     params = SegmentParams(model.info.score_threshold, 0.5, 0.5, None, False)
-    rows = []
+    rows: dict[str, list[dict]] = {fmt: [] for fmt in uploads}
     for i in range(reps + 1):
-        t0 = time.perf_counter()
-        result = run_segment(model, settings, params, rgb, depth, "bench")
-        t1 = time.perf_counter()
-        view = segment_view(result)
-        t2 = time.perf_counter()
-        SegmentResponse.model_validate({**view, "timings_ms": {}}).model_dump_json()
-        t3 = time.perf_counter()
-        if i:  # the first run warms caches
-            rows.append({**result.timings, "encode": t2 - t1, "json": t3 - t2, "total": t3 - t0})
-        n_objects = len(result.objects)
-    med = {k: statistics.median(r[k] for r in rows) for k in rows[0]}
-    med["overhead"] = med["total"] - med["inference"]
-    med["n_objects"] = n_objects
-    return med
+        for fmt, (rgb, depth) in uploads.items():
+            row = _timed_request(model, settings, params, rgb, depth)
+            if i:  # the first round warms caches
+                rows[fmt].append(row)
+    out = {}
+    for fmt, runs in rows.items():
+        med = {k: statistics.median(r[k] for r in runs) for k in runs[0] if k != "n_objects"}
+        # Per run, then the median: the model's own jitter (+-3 ms) would swamp a difference
+        # of two medians.
+        med["overhead"] = statistics.median(r["total"] - r["inference"] for r in runs)
+        out[fmt] = {**med, "n_objects": runs[0]["n_objects"]}
+    return out
+
+
+def _timed_request(
+    model: OnnxModel, settings: Settings, params: SegmentParams, rgb: bytes, depth: bytes
+) -> dict[str, float]:
+    t0 = time.perf_counter()
+    result = run_segment(model, settings, params, rgb, depth, "bench")
+    t1 = time.perf_counter()
+    view = segment_view(result)
+    t2 = time.perf_counter()
+    SegmentResponse.model_validate({**view, "timings_ms": {}}).model_dump_json()
+    t3 = time.perf_counter()
+    return {
+        **result.timings,
+        "encode": t2 - t1,
+        "json": t3 - t2,
+        "total": t3 - t0,
+        "n_objects": len(result.objects),
+    }
 
 
 def bench_mc(n: int, reps: int) -> tuple[float, float]:
@@ -170,24 +191,21 @@ def main() -> int:
         f"{info.input_height}, {args.threads} intra-op threads, {os.cpu_count()} CPUs"
     )
 
-    o = bench_overhead(model, settings, args.reps)
-    print(f"\n[1] 480x640 request, {o['n_objects']} objects, median of {args.reps} (ms):")
-    for k in (
-        "decode",
-        "health",
-        "preprocess",
-        "inference",
-        "postprocess",
-        "consistency",
-        "encode",
-        "json",
-        "total",
-    ):
-        print(f"    {k:12s} {o[k] * 1e3:8.2f}")
+    overhead = bench_overhead(model, settings, args.reps)
+    png, jpg = overhead[".png"], overhead[".jpg"]
     print(
-        f"    service overhead {o['overhead'] * 1e3:.2f} ms = "
-        f"{o['overhead'] / o['inference']:.1%} of model time (goal <= 10%)"
+        f"\n[1] 480x640 request, {png['n_objects']} objects, 16-bit PNG depth, median of "
+        f"{args.reps} (ms):"
     )
+    print(f"    {'stage':12s} {'RGB PNG':>8s} {'RGB JPEG':>9s}")
+    stages = ("decode", "health", "preprocess", "inference", "postprocess", "consistency")
+    for k in (*stages, "encode", "json", "total"):
+        print(f"    {k:12s} {png[k] * 1e3:8.2f} {jpg[k] * 1e3:9.2f}")
+    for name, o in (("RGB PNG", png), ("RGB JPEG", jpg)):
+        print(
+            f"    service overhead, {name}: {o['overhead'] * 1e3:.2f} ms = "
+            f"{o['overhead'] / o['inference']:.1%} of model time (goal <= 10%)"
+        )
 
     enc, mc = bench_mc(50, args.reps)
     print(

@@ -14,7 +14,6 @@ from pathlib import Path
 from typing import Any
 
 OPSET = 17
-PASS_MASKS = {"fused": (1.0, 1.0), "rgb": (1.0, 0.0), "depth": (0.0, 1.0)}
 GATE_SCALE = "1"  # stride 8
 
 
@@ -79,7 +78,7 @@ def run(args: argparse.Namespace) -> int:
 
 
 def export_graph(model, passes: tuple[str, ...]):
-    """The exported module: backbones once, then fusion and heads per pass."""
+    """The exported module: backbones once, fusion per pass, heads on the passes batched."""
     import torch
 
     class ExportGraph(torch.nn.Module):
@@ -90,17 +89,14 @@ def export_graph(model, passes: tuple[str, ...]):
         def forward(self, rgb: torch.Tensor, depth: torch.Tensor, presence: torch.Tensor):
             p = presence[None]
             features = self.model.extract(rgb, depth, p)
+            detections, weights = self.model.detect_passes(
+                features, p, tuple(rgb.shape[-2:]), passes
+            )
             outputs: list[torch.Tensor] = []
-            gates = None
-            for name in passes:
-                mask = torch.tensor(PASS_MASKS[name], dtype=p.dtype)
-                det, _, weights = self.model.detect(features, p * mask, tuple(rgb.shape[-2:]))
-                d = det[0]
+            for d in detections.values():
                 outputs += [d["boxes"], d["scores"], d["masks"][:, 0]]
-                if name == "fused" and GATE_SCALE in weights:
-                    gates = weights[GATE_SCALE][0].mean(dim=1)
-            if gates is not None:
-                outputs.append(gates)
+            if GATE_SCALE in weights:
+                outputs.append(weights[GATE_SCALE][0].mean(dim=1))
             return tuple(outputs)
 
     return ExportGraph().eval()

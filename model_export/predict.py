@@ -11,18 +11,7 @@ from pathlib import Path
 
 import numpy as np
 
-from service.inference.session import ModelOutput, OnnxModel, PassOutput
-
-PASSES = ("fused", "rgb", "depth")
-
-
-def pass_presences(presence: np.ndarray) -> dict[str, np.ndarray]:
-    """The presence vector of each pass: fused uses it as given, unimodal passes mask it."""
-    return {
-        "fused": presence,
-        "rgb": presence * np.array([1, 0], np.float32),
-        "depth": presence * np.array([0, 1], np.float32),
-    }
+from service.inference.session import PASSES, ModelOutput, OnnxModel, PassOutput
 
 
 class TorchPredictor:
@@ -42,17 +31,14 @@ class TorchPredictor:
             depth_t = torch.from_numpy(depth)[None]
             pres = torch.from_numpy(presence.astype(np.float32))[None]
             features = self.model.extract(rgb_t, depth_t, pres)
-            out: dict[str, PassOutput] = {}
-            gates = None
-            for name in self.passes:
-                p = torch.from_numpy(pass_presences(presence.astype(np.float32))[name])[None]
-                det, _, weights = self.model.detect(features, p, tuple(rgb.shape[-2:]))
-                d = det[0]
-                out[name] = PassOutput(
-                    d["boxes"].numpy(), d["scores"].numpy(), d["masks"][:, 0].numpy()
-                )
-                if name == "fused" and "1" in weights:
-                    gates = weights["1"][0].mean(dim=1).numpy()
+            detections, weights = self.model.detect_passes(
+                features, pres, tuple(rgb.shape[-2:]), self.passes
+            )
+        out = {
+            name: PassOutput(d["boxes"].numpy(), d["scores"].numpy(), d["masks"][:, 0].numpy())
+            for name, d in detections.items()
+        }
+        gates = weights["1"][0].mean(dim=1).numpy() if "1" in weights else None
         return ModelOutput(out, gates)
 
 

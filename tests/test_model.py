@@ -28,6 +28,19 @@ def test_gate_weights_are_a_softmax_over_modalities() -> None:
         assert (w > 0).all() and (w < 1).all()
 
 
+def test_gate_weights_are_the_papers_softmax_of_per_modality_logits() -> None:
+    torch.manual_seed(0)
+    gate = SoftGateFusion([4, 6])
+    f = [features(2, [4, 6], 0), features(2, [4, 6], 1)]
+    fused, weights = gate(f, torch.ones(2, 2))
+    for (name, w), convs in zip(weights.items(), gate.gates, strict=True):
+        stacked = torch.cat([f[0][name], f[1][name]], dim=1)
+        expected = torch.softmax(torch.stack([c(stacked) for c in convs], dim=1), dim=1)
+        assert torch.allclose(w, expected, atol=1e-6)
+        scaled = torch.cat([f[0][name] * expected[:, 0], f[1][name] * expected[:, 1]], dim=1)
+        assert torch.allclose(fused[name], scaled, atol=1e-6)
+
+
 @pytest.mark.parametrize("present", [0, 1])
 def test_unimodal_pass_gives_the_present_modality_weight_exactly_one(present: int) -> None:
     gate = SoftGateFusion([4, 6])
@@ -84,17 +97,38 @@ def test_every_variant_trains_a_step_with_finite_losses(variant: str) -> None:
 
 @pytest.mark.parametrize("variant", ["rgb", "depth", "concat", "gated"])
 def test_passes_sharing_one_extraction_equal_separate_runs(variant: str) -> None:
-    """The MC-scored call reuses one backbone run: each pass must equal its own full run."""
+    """The MC-scored call reuses one backbone run, takes the exact unimodal shortcut and runs
+    the heads of all passes as one batch: each pass must equal its own full run."""
+    from model_export.model.mmrnet import PASS_PRESENCE
+
     torch.manual_seed(0)
     model = build_model(ModelConfig(variant=variant, input_height=64, input_width=96)).eval()
     model.roi_heads.score_thresh = 0.0  # keep every detection, so the comparison is not empty
     rgb, depth = torch.randn(1, 3, 64, 96), torch.rand(1, 1, 64, 96)
     with torch.no_grad():
-        shared = model.extract(rgb, depth, torch.ones(1, 2))
-        for presence in ([1.0, 0.0], [0.0, 1.0], [1.0, 1.0]):
-            p = torch.tensor([presence])
-            from_shared, _, _ = model.detect(shared, p, (64, 96))
-            separate, _ = model(rgb, depth, p)
+        both = torch.ones(1, 2)
+        passes, _ = model.detect_passes(model.extract(rgb, depth, both), both, (64, 96))
+        assert list(passes) == ["fused", "rgb", "depth"]
+        for name, presence in PASS_PRESENCE.items():
+            separate, _ = model(rgb, depth, torch.tensor([presence]))
             assert len(separate[0]["scores"]) > 0
             for key in ("boxes", "scores", "masks"):
-                assert torch.allclose(from_shared[0][key], separate[0][key], atol=1e-5), key
+                assert torch.allclose(passes[name][key], separate[0][key], atol=1e-5), key
+
+
+def test_gather_merged_roi_align_equals_torchvisions_multiscale_roi_align() -> None:
+    from torchvision.ops import MultiScaleRoIAlign
+
+    from model_export.model.roi_pool import GatherMergedRoIAlign
+
+    g = torch.Generator().manual_seed(0)
+    maps = OrderedDict((str(i), torch.randn(1, 8, 64 >> i, 96 >> i, generator=g)) for i in range(3))
+    xy = torch.rand(40, 2, generator=g) * torch.tensor([80.0, 50.0])
+    wh = torch.rand(40, 2, generator=g) * torch.tensor([300.0, 250.0]) + 2
+    boxes = [torch.cat([xy, xy + wh], dim=1)]
+    pool = GatherMergedRoIAlign(list(maps), 7, 2)
+    ours = pool(maps, boxes, [(256, 384)])
+    assert pool.map_levels(boxes).unique().numel() == 3  # RoIs on every level
+    reference = MultiScaleRoIAlign(list(maps), 7, 2)(maps, boxes, [(256, 384)])
+    assert torch.equal(ours, reference)
+    assert pool(maps, [torch.zeros(0, 4)], [(256, 384)]).shape == (0, 8, 7, 7)

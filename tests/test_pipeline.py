@@ -22,7 +22,7 @@ from model_export.training import load_checkpoint  # noqa: E402
 from service.cli import main  # noqa: E402
 
 SIZE = "96x128"
-MARGIN = 0.06  # the parity export's score threshold (0.05) plus a margin
+MARGIN = 0.015  # the parity export's score threshold (0.01) plus a margin
 
 
 @pytest.fixture(scope="module")
@@ -76,7 +76,7 @@ def test_onnx_matches_eager_torch_on_generated_scenes(
     trained: dict[str, Path], condition: str
 ) -> None:
     # A low score threshold, so that even the barely trained model's RGB-off pass has detections.
-    model, _ = load_checkpoint(trained["run"] / "last.pt", {"score_threshold": 0.05})
+    model, _ = load_checkpoint(trained["run"] / "last.pt", {"score_threshold": 0.01})
     path = trained["root"] / "parity.onnx"
     if not path.exists():
         export_onnx(model, path, ("fused", "rgb", "depth"), "parity", "0")

@@ -16,16 +16,25 @@ from collections import OrderedDict
 
 import torch
 from torch import nn
+from torch.nn import functional as F
 
-# Added to absent modalities' gate logits: exp(-1e4) underflows to exactly 0 in float32.
+# Added to absent modalities' gate logits: sigmoid(-1e4) is exactly 0 in float32.
 _ABSENT_LOGIT = -1.0e4
 
 
 class SoftGateFusion(nn.Module):
+    """The MSG gates for the two modalities (RGB, depth).
+
+    With two modalities the softmax is a sigmoid of the logit difference, so each scale
+    costs one 1x1 conv (with the difference of the two gates' weights) and two sigmoids;
+    the parameters stay one conv per modality, as in the paper.
+    """
+
     def __init__(self, channels: list[int], num_modalities: int = 2) -> None:
         super().__init__()
-        self.num_modalities = num_modalities
-        # gates[j][m]: N*C_j -> C_j channels, the gate logits of modality m at scale j.
+        if num_modalities != 2:
+            raise ValueError("SoftGateFusion gates exactly two modalities (RGB, depth)")
+        # gates[j][m]: 2*C_j -> C_j channels, the gate logits of modality m at scale j.
         self.gates = nn.ModuleList(
             nn.ModuleList(nn.Conv2d(num_modalities * c, c, 1) for _ in range(num_modalities))
             for c in channels
@@ -33,42 +42,40 @@ class SoftGateFusion(nn.Module):
         self.out_channels = [num_modalities * c for c in channels]
 
     def forward(
-        self, features: list[OrderedDict[str, torch.Tensor]], presence: torch.Tensor
+        self,
+        features: list[OrderedDict[str, torch.Tensor]],
+        presence: torch.Tensor,
+        unimodal: bool = False,
     ) -> tuple[OrderedDict[str, torch.Tensor], dict[str, torch.Tensor]]:
-        """features[m][name]: [B, C, H, W]; presence: [B, N] of 0/1.
+        """features[m][name]: [B, C, H, W], zero for an absent modality; presence: [B, 2] of 0/1.
 
-        Returns the fused features and, per scale, the gate weights [B, N, C, H, W].
+        ``unimodal`` says the caller knows at most one modality is present: the gates are then
+        skipped, which is exact (the present modality's weight is 1, the absent one's features
+        are 0). Returns the fused features and, per scale, the gate weights [B, 2, C, H, W]
+        (none when skipped).
         """
+        if unimodal:
+            fused = OrderedDict(
+                (name, torch.cat([f[name] for f in features], dim=1)) for name in features[0]
+            )
+            return fused, {}
         fused: OrderedDict[str, torch.Tensor] = OrderedDict()
         weights: dict[str, torch.Tensor] = {}
-        mask = (1.0 - presence) * _ABSENT_LOGIT  # [B, N]
-        for (name, _), gates in zip(features[0].items(), self.gates, strict=True):
-            per_modality = [f[name] for f in features]
-            stacked_input = torch.cat(per_modality, dim=1)
-            logits = [
-                gate(stacked_input) + mask[:, m, None, None, None] for m, gate in enumerate(gates)
-            ]
-            w = softmax_across(logits)
-            fused[name] = torch.cat([f * w_m for f, w_m in zip(per_modality, w, strict=True)], 1)
-            weights[name] = torch.stack(w, dim=1)
+        mask = (1.0 - presence) * _ABSENT_LOGIT  # [B, 2]
+        mask_difference = (mask[:, 0] - mask[:, 1])[:, None, None, None]
+        for name, (gate_rgb, gate_depth) in zip(features[0], self.gates, strict=True):
+            rgb, depth = features[0][name], features[1][name]
+            # softmax([a, b])[0] = sigmoid(a - b), and a - b is one conv with weight difference.
+            logit_difference = F.conv2d(
+                torch.cat([rgb, depth], dim=1),
+                gate_rgb.weight - gate_depth.weight,
+                gate_rgb.bias - gate_depth.bias,
+            )
+            logit_difference = logit_difference + mask_difference
+            w_rgb, w_depth = torch.sigmoid(logit_difference), torch.sigmoid(-logit_difference)
+            fused[name] = torch.cat([rgb * w_rgb, depth * w_depth], dim=1)
+            weights[name] = torch.stack([w_rgb, w_depth], dim=1)
         return fused, weights
-
-
-def softmax_across(logits: list[torch.Tensor]) -> list[torch.Tensor]:
-    """Softmax over a list of same-shaped tensors, element by element.
-
-    The same values as ``torch.softmax(torch.stack(logits, 1), 1)``, written with element-wise
-    ops only: onnxruntime's Softmax over a non-last axis of a 5-D tensor took ~185 ms of a
-    ~500 ms MC-scored call here.
-    """
-    top = logits[0]
-    for x in logits[1:]:
-        top = torch.maximum(top, x)
-    exps = [torch.exp(x - top) for x in logits]
-    total = exps[0]
-    for e in exps[1:]:
-        total = total + e
-    return [e / total for e in exps]
 
 
 class ConcatFusion(nn.Module):
@@ -78,10 +85,13 @@ class ConcatFusion(nn.Module):
         self.out_channels = list(channels)
 
     def forward(
-        self, features: list[OrderedDict[str, torch.Tensor]], presence: torch.Tensor
+        self,
+        features: list[OrderedDict[str, torch.Tensor]],
+        presence: torch.Tensor,
+        unimodal: bool = False,
     ) -> tuple[OrderedDict[str, torch.Tensor], dict[str, torch.Tensor]]:
         fused: OrderedDict[str, torch.Tensor] = OrderedDict()
-        for (name, _), mix in zip(features[0].items(), self.mix, strict=True):
+        for name, mix in zip(features[0], self.mix, strict=True):
             fused[name] = mix(torch.cat([f[name] for f in features], dim=1))
         return fused, {}
 
@@ -92,6 +102,9 @@ class SingleModality(nn.Module):
         self.out_channels = list(channels)
 
     def forward(
-        self, features: list[OrderedDict[str, torch.Tensor]], presence: torch.Tensor
+        self,
+        features: list[OrderedDict[str, torch.Tensor]],
+        presence: torch.Tensor,
+        unimodal: bool = False,
     ) -> tuple[OrderedDict[str, torch.Tensor], dict[str, torch.Tensor]]:
         return features[0], {}

@@ -18,17 +18,21 @@ from torchvision.models.detection.image_list import ImageList
 from torchvision.models.detection.mask_rcnn import MaskRCNNHeads, MaskRCNNPredictor
 from torchvision.models.detection.roi_heads import RoIHeads
 from torchvision.models.detection.rpn import RegionProposalNetwork, RPNHead
-from torchvision.ops import FeaturePyramidNetwork, MultiScaleRoIAlign
+from torchvision.ops import FeaturePyramidNetwork
 from torchvision.ops.feature_pyramid_network import LastLevelMaxPool
 
 from model_export.model.backbone import FEATURE_NAMES, ResNetTrunk, group_norm
 from model_export.model.config import MODALITIES, ModelConfig
 from model_export.model.fusion import ConcatFusion, SingleModality, SoftGateFusion
+from model_export.model.roi_pool import GatherMergedRoIAlign
 
 Features = OrderedDict[str, torch.Tensor]
 Detections = list[dict[str, torch.Tensor]]
 
 IN_CHANNELS = {"rgb": 3, "depth": 1}
+# The passes of an MC-scored call, as masks on the request's presence of (rgb, depth).
+PASS_PRESENCE = {"fused": (1.0, 1.0), "rgb": (1.0, 0.0), "depth": (0.0, 1.0)}
+PASSES = tuple(PASS_PRESENCE)
 
 
 class MMRNet(nn.Module):
@@ -66,7 +70,7 @@ class MMRNet(nn.Module):
         )
         pool_names = list(FEATURE_NAMES)
         self.roi_heads = RoIHeads(
-            box_roi_pool=MultiScaleRoIAlign(pool_names, output_size=7, sampling_ratio=2),
+            box_roi_pool=GatherMergedRoIAlign(pool_names, output_size=7, sampling_ratio=2),
             # No normalisation in the RoI heads: GroupNorm's ONNX decomposition cannot
             # reshape an empty batch of RoIs, which is what an image without objects gives.
             box_head=TwoMLPHead(c.fpn_channels * 7 * 7, c.box_head_dim),
@@ -79,7 +83,7 @@ class MMRNet(nn.Module):
             score_thresh=c.score_threshold,
             nms_thresh=0.5,
             detections_per_img=c.detections_per_image,
-            mask_roi_pool=MultiScaleRoIAlign(pool_names, output_size=14, sampling_ratio=2),
+            mask_roi_pool=GatherMergedRoIAlign(pool_names, output_size=14, sampling_ratio=2),
             mask_head=MaskRCNNHeads(c.fpn_channels, [c.fpn_channels] * c.mask_head_layers, 1),
             mask_predictor=MaskRCNNPredictor(c.fpn_channels, c.fpn_channels, c.num_classes),
         )
@@ -97,17 +101,14 @@ class MMRNet(nn.Module):
             for name, backbone in self.backbones.items()
         ]
 
-    def detect(
-        self,
-        features: list[Features],
-        presence: torch.Tensor,
-        image_shape: tuple[int, int],
-        targets: list[dict[str, torch.Tensor]] | None = None,
-    ) -> tuple[Detections, dict[str, torch.Tensor], dict[str, torch.Tensor]]:
-        """Fusion -> FPN -> RPN -> RoI heads for one modality presence.
+    def fuse(
+        self, features: list[Features], presence: torch.Tensor, unimodal: bool = False
+    ) -> tuple[Features, dict[str, torch.Tensor]]:
+        """Zero absent modalities' features and fuse them: (fused features, gate weights).
 
-        Returns (detections, losses, gate weights per scale). Detection masks are
-        box-frame probabilities [N, 1, 28, 28], not pasted into the image.
+        ``unimodal``: the caller knows at most one modality is present (an RGB-only or
+        depth-only pass), so fusion may take its exact shortcut. A flag, not a test of
+        ``presence``, because a traced graph cannot branch on input values.
         """
         # Zeroing absent features here, not in extract, lets passes with different presence
         # share one extraction: each pass sees exactly what a separate unimodal run would.
@@ -117,14 +118,65 @@ class MMRNet(nn.Module):
             OrderedDict((k, v * present[:, i, None, None, None]) for k, v in f.items())
             for i, f in enumerate(features)
         ]
-        fused, gate_weights = self.fusion(features, present)
+        return self.fusion(features, present, unimodal)
+
+    def heads(
+        self,
+        fused: Features,
+        image_shape: tuple[int, int],
+        targets: list[dict[str, torch.Tensor]] | None = None,
+    ) -> tuple[Detections, dict[str, torch.Tensor]]:
+        """FPN -> RPN -> RoI heads on a batch of fused features: (detections, losses).
+
+        Detection masks are box-frame probabilities [N, 1, 28, 28], not pasted into the image.
+        """
         pyramid = self.fpn(fused)
-        batch = presence.shape[0]
         anchor_ref = next(iter(pyramid.values()))
+        batch = anchor_ref.shape[0]
         images = ImageList(anchor_ref.new_zeros((batch, 1, *image_shape)), [image_shape] * batch)
         proposals, rpn_losses = self.rpn(images, pyramid, targets)
         detections, roi_losses = self.roi_heads(pyramid, proposals, images.image_sizes, targets)
-        return detections, {**rpn_losses, **roi_losses}, gate_weights
+        return detections, {**rpn_losses, **roi_losses}
+
+    def detect(
+        self,
+        features: list[Features],
+        presence: torch.Tensor,
+        image_shape: tuple[int, int],
+        targets: list[dict[str, torch.Tensor]] | None = None,
+        unimodal: bool = False,
+    ) -> tuple[Detections, dict[str, torch.Tensor], dict[str, torch.Tensor]]:
+        """Fusion -> heads for one modality presence: (detections, losses, gate weights)."""
+        fused, gate_weights = self.fuse(features, presence, unimodal)
+        detections, losses = self.heads(fused, image_shape, targets)
+        return detections, losses, gate_weights
+
+    def detect_passes(
+        self,
+        features: list[Features],
+        presence: torch.Tensor,
+        image_shape: tuple[int, int],
+        passes: tuple[str, ...] = PASSES,
+    ) -> tuple[dict[str, dict[str, torch.Tensor]], dict[str, torch.Tensor]]:
+        """The passes of one image (``presence`` [1, 2]) from one extraction.
+
+        Each pass fuses on its own presence (the request's, masked by ``PASS_PRESENCE``);
+        the heads then run once on the passes stacked as a batch, which onnxruntime
+        spreads over its threads far better than one small pass after another. Returns
+        (detections per pass, the fused pass's gate weights).
+        """
+        fused_per_pass, gate_weights = [], {}
+        for name in passes:
+            mask = presence.new_tensor(PASS_PRESENCE[name])
+            fused, weights = self.fuse(features, presence * mask, unimodal=name != "fused")
+            fused_per_pass.append(fused)
+            if name == "fused":
+                gate_weights = weights
+        batch = OrderedDict(
+            (k, torch.cat([f[k] for f in fused_per_pass])) for k in fused_per_pass[0]
+        )
+        detections, _ = self.heads(batch, image_shape)
+        return dict(zip(passes, detections, strict=True)), gate_weights
 
     def forward(
         self,

@@ -8,10 +8,11 @@ size once, by pasting the box-frame masks directly at the upload resolution.
 from __future__ import annotations
 
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
+from concurrent.futures import ThreadPoolExecutor
 from contextlib import contextmanager
 from dataclasses import dataclass, field
-from typing import Literal
+from typing import Literal, TypeVar
 
 import cv2
 import numpy as np
@@ -31,6 +32,8 @@ from service.perception.sensor_health import Health, HealthThresholds, check_dep
 from service.settings import Settings
 
 Mode = Literal["fused", "rgb_only", "depth_only"]
+R = TypeVar("R")
+D = TypeVar("D")
 MODALITIES = ("rgb", "depth")
 # Order of severity: the first reason of an object is its primary reason (metrics label).
 REASON_ORDER = (
@@ -153,6 +156,57 @@ def _depth_background(depth_m: np.ndarray) -> np.ndarray:
     return np.repeat(out[:, :, None], 3, axis=2)
 
 
+# A request's rgb and depth are decoded and preprocessed side by side: OpenCV's decoders,
+# resizes and the depth inpainting release the GIL, so the two overlap on two cores. One
+# thread per request running at once is all it needs (the limiter bounds those).
+_RGB_POOL = ThreadPoolExecutor(max_workers=8, thread_name_prefix="mmrnet-rgb")
+
+
+def side_by_side(rgb_fn: Callable[[], R], depth_fn: Callable[[], D]) -> tuple[R, D]:
+    """(rgb_fn(), depth_fn()): the RGB one on the pool, the depth one on this thread.
+
+    An RGB error is raised before a depth error, as if they had run one after the other.
+    """
+    rgb_job = _RGB_POOL.submit(rgb_fn)
+    try:
+        depth_out = depth_fn()
+    except Exception:
+        rgb_job.result()
+        raise
+    return rgb_job.result(), depth_out
+
+
+def _prepare_rgb(
+    rgb: np.ndarray | None, health: Health, width: int, height: int
+) -> tuple[np.ndarray | None, np.ndarray | None]:
+    """(RGB at model size for the overlay, model input or None when absent or failed)."""
+    if rgb is None:
+        return None, None
+    small = _resize(rgb, width, height)
+    return small, normalize_rgb(small) if health.ok else None
+
+
+def _prepare_depth(
+    depth: np.ndarray | None,
+    health: Health,
+    width: int,
+    height: int,
+    depth_range: DepthRange,
+    settings: Settings,
+) -> tuple[np.ndarray | None, np.ndarray | None, Health]:
+    """(depth at model size, model input or None, health updated if it cannot be normalised)."""
+    if depth is None:
+        return None, None, health
+    small = _resize(depth, width, height, nearest=True)
+    if not health.ok:
+        return small, None, health
+    try:
+        normalized = preprocess_depth(small, depth_range, settings.depth_max_invalid_fraction)
+    except DepthUnusableError as exc:
+        return small, None, Health("depth", "failed", "depth_unusable", str(exc))
+    return small, normalized.normalized, health
+
+
 def to_upload(
     p: PassOutput, threshold: float, scale: tuple[float, float], width: int, height: int
 ) -> Detections:
@@ -207,17 +261,19 @@ def run_segment(
     depth_range = DepthRange(settings.depth_min_m, settings.depth_max_m)
 
     with t("decode"):
-        rgb = decode_rgb(rgb_bytes, settings.max_pixels) if rgb_bytes is not None else None
-        depth = (
-            decode_depth(
-                depth_bytes,
-                settings.max_pixels,
-                params.depth_scale,
-                settings.depth_png_scale_m,
-                settings.depth_nonfinite_as_invalid,
-            )
-            if depth_bytes is not None
-            else None
+        rgb, depth = side_by_side(
+            lambda: decode_rgb(rgb_bytes, settings.max_pixels) if rgb_bytes is not None else None,
+            lambda: (
+                decode_depth(
+                    depth_bytes,
+                    settings.max_pixels,
+                    params.depth_scale,
+                    settings.depth_png_scale_m,
+                    settings.depth_nonfinite_as_invalid,
+                )
+                if depth_bytes is not None
+                else None
+            ),
         )
         rgb, depth = match_sizes(rgb, depth, settings.aspect_tolerance)
     ref = rgb if rgb is not None else depth
@@ -236,17 +292,10 @@ def run_segment(
         }
 
     with t("preprocess"):
-        rgb_small = _resize(rgb, w_in, h_in) if rgb is not None else None
-        rgb_in = normalize_rgb(rgb_small) if rgb_small is not None and health["rgb"].ok else None
-        depth_in = None
-        depth_small = _resize(depth, w_in, h_in, nearest=True) if depth is not None else None
-        if depth_small is not None and health["depth"].ok:
-            try:
-                depth_in = preprocess_depth(
-                    depth_small, depth_range, settings.depth_max_invalid_fraction
-                ).normalized
-            except DepthUnusableError as exc:
-                health["depth"] = Health("depth", "failed", "depth_unusable", str(exc))
+        (rgb_small, rgb_in), (depth_small, depth_in, health["depth"]) = side_by_side(
+            lambda: _prepare_rgb(rgb, health["rgb"], w_in, h_in),
+            lambda: _prepare_depth(depth, health["depth"], w_in, h_in, depth_range, settings),
+        )
         background = (
             rgb_small if rgb_small is not None else _depth_background(depth_small)  # type: ignore[arg-type]
         )
