@@ -1,9 +1,20 @@
 """Reproduce the paper's study (Tables 1-5, Figure 1) on this project's data, from checkpoints.
 
 Finds a checkpoint per variant (``--runs DIR/VARIANT/last.pt`` or ``--checkpoint V=PATH``),
-trains the missing ones with ``--train`` (the same ``mmrnet train`` code, data, schedule and
-seed), evaluates what exists and writes a Markdown report, JSON and figures. Every number in
-the report is measured here; missing variants are reported as "not trained".
+trains the missing comparison variants with ``--train`` (the same ``mmrnet train`` code, data,
+schedule and seed), evaluates what exists and writes a Markdown report, JSON and figures. Every
+number in the report is measured here; missing variants are reported as "not trained".
+
+Tables A and B compare runs of one common schedule (``gated`` is the method); the bundled
+service model ``default`` has its own, longer schedule, so it is an extra, labelled row there and
+the model of Table C, the reliability analysis, the threshold, the faults and the gate maps::
+
+    mmrnet study --train --runs runs/study --checkpoint default=runs/default/bundled_step6000.pt \
+        --train-steps 1000 --data-root data --out docs/study --limit 100 --train-scenes 100 \
+        --fault-scenes 25 --threads 2
+
+``default`` is the bundled model's checkpoint, trained by the command recorded in
+models/mmrnet_default.json; ``--train`` never trains it.
 """
 
 from __future__ import annotations
@@ -63,8 +74,16 @@ VARIANTS: dict[str, Variant] = {
             False,
         ),
         Variant(
+            "gated",
+            "gated + dynamic ensemble",
+            "MSG Fusion + dynamic ensemble",
+            ("--variant", "gated"),
+            "gated",
+            True,
+        ),
+        Variant(
             "default",
-            "gated + dynamic ensemble (default)",
+            "bundled service model (gated + dynamic ensemble, its own longer schedule)",
             "MSG Fusion + dynamic ensemble",
             ("--variant", "gated"),
             "gated",
@@ -72,6 +91,14 @@ VARIANTS: dict[str, Variant] = {
         ),
     )
 }
+# The bundled service model: trained by the command in its model card, never by --train, and
+# not on the comparison schedule, so Tables A/B show it only as an extra, labelled row.
+BUNDLED = "default"
+BUNDLED_CARD = "models/mmrnet_default.json"
+TABLE_A = ("rgb", "depth", "concat", "gated_nodel", "gated")
+TABLE_B = ("concat", "gated_nodel", "gated")
+# --train copies the schedule of the first of these that exists (never the bundled model's)
+SCHEDULE_REFERENCE = ("gated", "gated_nodel", "concat", "rgb", "depth")
 
 # Reference values from ../shared/paper/mmrnet.tex (MetaGraspNet real data), shown beside ours.
 PAPER = {
@@ -84,7 +111,7 @@ PAPER = {
     "table2": {  # box AP, box MC, mask AP, mask MC, RGB off box/mask AP, depth off box/mask AP
         "concat": (82.8, 43.0, 78.8, 41.0, 0.0, 0.0, 75.2, 68.6),
         "gated_nodel": (84.5, 39.1, 80.3, 36.7, 0.6, 0.3, 78.1, 74.3),
-        "default": (84.9, 82.9, 80.2, 84.7, 76.6, 69.6, 84.0, 79.3),
+        "gated": (84.9, 82.9, 80.2, 84.7, 76.6, 69.6, 84.0, 79.3),
     },
     "table3": {"train": (91.4, 92.7), "test": (82.9, 84.7), "test-novel": (73.4, 73.7)},
 }
@@ -331,17 +358,17 @@ def training_argv(
 def train_missing(
     args: argparse.Namespace, checkpoints: dict[str, Path | None]
 ) -> dict[str, list[str]]:
-    """Train (or resume) every variant without a complete checkpoint; returns the commands."""
+    """Train (or resume) every comparison variant without a complete checkpoint, with the
+    schedule of an existing comparison run; returns the commands. The bundled model is never
+    trained here (its model card records how it was)."""
     from service.cli import main as cli_main
 
-    metas = {k: read_meta(p) for k, p in checkpoints.items() if p is not None}
-    reference = None
-    for key in ("default", "gated_nodel", "concat", "rgb", "depth"):
-        if key in metas:
-            reference = metas[key].get("settings")
-            break
+    metas = {k: read_meta(p) for k, p in checkpoints.items() if p is not None and k != BUNDLED}
+    reference = next((metas[k].get("settings") for k in SCHEDULE_REFERENCE if k in metas), None)
     commands = {}
     for key, path in checkpoints.items():
+        if key == BUNDLED:
+            continue
         if path is not None and checkpoint_info(path, metas[key])["complete"]:
             continue
         if path is not None and path != args.runs / key / "last.pt":
@@ -517,7 +544,7 @@ def gate_summary(maps: list[dict[str, Any]]) -> dict[str, Any]:
 def evaluate_variant(
     key: str, path: Path, args: argparse.Namespace, study: dict[str, Any]
 ) -> dict[str, Any]:
-    """Evaluate one checkpoint on its splits; the default model also gets reliability, faults
+    """Evaluate one checkpoint on its splits; the bundled model also gets reliability, faults
     and gate maps (written into ``study``)."""
     from model_export.data.dataset import BinPickingDataset
     from model_export.evaluate import evaluate_split
@@ -536,7 +563,7 @@ def evaluate_variant(
         warnings.append(f"trained with dynamic_ensemble={de}, expected {expected.dynamic_ensemble}")
     predictor = TorchPredictor(model)
     size = (model.config.input_height, model.config.input_width)
-    splits = SPLITS if key == "default" else ("test", "test-novel")
+    splits = SPLITS if key == BUNDLED else ("test", "test-novel")
     evaluations, records = {}, {}
     for split in splits:
         root = args.data_root / split
@@ -547,7 +574,7 @@ def evaluate_variant(
         evaluations[split] = ev.summary()
         records[split] = ev.detections
     result = {"checkpoint": info, "warnings": warnings, "splits": evaluations}
-    if key == "default":
+    if key == BUNDLED:
         study["reliability"] = reliability_section(records)
         threshold = study["reliability"]["threshold"]["mc_mask"]
         test_root = args.data_root / "test"
@@ -677,41 +704,41 @@ def plot_tables(study: dict[str, Any], out: Path) -> list[str]:
     plt = _plt()
     written = []
     ev = study["variants"]
-    keys = [k for k in ("rgb", "depth", "concat", "gated_nodel", "default") if k in ev]
+    keys = [k for k in _table_rows(study, TABLE_A) if k in ev]
     if keys:
-        fig, ax = plt.subplots(figsize=(7, 3.5))
+        fig, ax = plt.subplots(figsize=(8, 3.5))
         x = np.arange(len(keys))
         for i, split in enumerate(("test", "test-novel")):
             vals = [ev[k]["splits"].get(split, {}).get("ap", {}).get("both", {}) for k in keys]
             ax.bar(x + (i - 0.5) * 0.4, [v.get("mask_ap", 0) for v in vals], 0.4, label=split)
-        ax.set(xticks=x, xticklabels=keys, ylabel="mask AP", title="Table A: mask AP by variant")
+        ax.set(ylabel="mask AP", title="Table A: mask AP by variant")
+        ax.set_xticks(x, [_tick(study, k) for k in keys], fontsize=8)
         ax.legend()
         fig.tight_layout()
         fig.savefig(out / "table_a.png", dpi=100)
         plt.close(fig)
         written.append("table_a.png")
-    keys_b = [
-        k for k in ("concat", "gated_nodel", "default") if k in ev and "test" in ev[k]["splits"]
-    ]
+    keys_b = [k for k in _table_rows(study, TABLE_B) if k in ev and "test" in ev[k]["splits"]]
     if keys_b:
         fig, ax = plt.subplots(figsize=(7, 3.5))
         x = np.arange(len(keys_b))
         for i, c in enumerate(CONDITIONS):
             vals = [ev[k]["splits"]["test"]["ap"][c]["mask_ap"] for k in keys_b]
             ax.bar(x + (i - 1) * 0.27, vals, 0.27, label=c)
-        ax.set(xticks=x, xticklabels=keys_b, ylabel="mask AP (test)")
+        ax.set(ylabel="mask AP (test)")
+        ax.set_xticks(x, [_tick(study, k) for k in keys_b], fontsize=8)
         ax.set_title("Table B: input conditions")
         ax.legend()
         fig.tight_layout()
         fig.savefig(out / "table_b.png", dpi=100)
         plt.close(fig)
         written.append("table_b.png")
-    if "default" in ev:
-        splits = [s for s in ("train", "test", "test-novel") if s in ev["default"]["splits"]]
+    if BUNDLED in ev:
+        splits = [s for s in ("train", "test", "test-novel") if s in ev[BUNDLED]["splits"]]
         fig, ax = plt.subplots(figsize=(5, 3.5))
         x = np.arange(len(splits))
         for i, kind in enumerate(("image_box", "image_mask")):
-            vals = [100 * (ev["default"]["splits"][s]["mc"][kind] or 0) for s in splits]
+            vals = [100 * (ev[BUNDLED]["splits"][s]["mc"][kind] or 0) for s in splits]
             ax.bar(x + (i - 0.5) * 0.4, vals, 0.4, label=kind.replace("image_", "MC "))
         ax.set(xticks=x, xticklabels=splits, ylabel="image MC x100", title="MC by split")
         ax.legend()
@@ -770,7 +797,12 @@ def _claim(
 
 
 def claims(study: dict[str, Any]) -> list[dict[str, Any]]:
-    """Each of the paper's statements, the numbers we measured for it and a verdict."""
+    """Each of the paper's statements, the numbers we measured for it and a verdict.
+
+    Claims about the method (A, B) compare runs of the common schedule only (``gated`` with
+    dynamic ensemble, ``gated_nodel`` without); claims about the shipped model (C, R) use the
+    bundled one.
+    """
     out = []
     g, r, d = (_ap(study, k, "test") for k in ("gated_nodel", "rgb", "depth"))
     out.append(
@@ -823,7 +855,7 @@ def claims(study: dict[str, Any]) -> list[dict[str, Any]]:
                 "RGB-off mask AP < 10% of fused",
             )
         )
-    both, off = _ap(study, "default", "test"), _ap(study, "default", "test", "rgb_off")
+    both, off = _ap(study, "gated", "test"), _ap(study, "gated", "test", "rgb_off")
     ratio = _pct(off, both)
     base = _pct(_ap(study, "gated_nodel", "test", "rgb_off"), _ap(study, "gated_nodel", "test"))
     out.append(
@@ -839,7 +871,7 @@ def claims(study: dict[str, Any]) -> list[dict[str, Any]]:
             ">= 50% of fused, and above the model without dynamic ensemble (if trained)",
         )
     )
-    off = _ap(study, "default", "test", "depth_off")
+    off = _ap(study, "gated", "test", "depth_off")
     ratio = _pct(off, both)
     out.append(
         _claim(
@@ -851,7 +883,7 @@ def claims(study: dict[str, Any]) -> list[dict[str, Any]]:
             "depth-off mask AP >= 80% of fused",
         )
     )
-    m_de, m_no = _mc(study, "default", "test"), _mc(study, "gated_nodel", "test")
+    m_de, m_no = _mc(study, "gated", "test"), _mc(study, "gated_nodel", "test")
     out.append(
         _claim(
             "B5",
@@ -862,7 +894,7 @@ def claims(study: dict[str, Any]) -> list[dict[str, Any]]:
             "image mask MC with > without dynamic ensemble",
         )
     )
-    a_de, a_no = _ap(study, "default", "test"), _ap(study, "gated_nodel", "test")
+    a_de, a_no = _ap(study, "gated", "test"), _ap(study, "gated_nodel", "test")
     out.append(
         _claim(
             "B6",
@@ -874,7 +906,7 @@ def claims(study: dict[str, Any]) -> list[dict[str, Any]]:
         )
     )
     for kind in ("box", "mask"):
-        vals = [_mc(study, "default", s, kind) for s in ("train", "test", "test-novel")]
+        vals = [_mc(study, BUNDLED, s, kind) for s in ("train", "test", "test-novel")]
         ok = None if None in vals else vals[0] > vals[1] > vals[2]
         paper = {"box": "91.4 > 82.9 > 73.4", "mask": "92.7 > 84.7 > 73.7"}[kind]
         out.append(
@@ -887,7 +919,7 @@ def claims(study: dict[str, Any]) -> list[dict[str, Any]]:
                 "train > test > test-novel",
             )
         )
-    mats = study["variants"].get("default", {}).get("splits", {}).get("test-novel", {})
+    mats = study["variants"].get(BUNDLED, {}).get("splits", {}).get("test-novel", {})
     by_mat = mats.get("mc", {}).get("by_material", {}) if mats else {}
     for material, worse in (("transparent", "depth"), ("specular", "depth"), ("dark", "rgb")):
         m = by_mat.get(material)
@@ -965,6 +997,12 @@ def render_report(study: dict[str, Any]) -> str:
         "`mmrnet study` from the checkpoints listed under *Runs*; the paper's numbers "
         "(MetaGraspNet real data, ResNet-50, ImageNet-pretrained) are shown for reference only.",
         "",
+        "Tables A and B compare runs trained on one common schedule (see *Runs*). The bundled "
+        f"service model `{BUNDLED}` has its own, longer schedule (the command in its model card, "
+        f"{BUNDLED_CARD}): it appears there only as an extra, labelled row, and it is the model "
+        "measured in Table C, the reliability analysis, the threshold, the sensor faults and the "
+        "gate heatmaps.",
+        "",
         f"Generated {study['generated']} by `{study['command']}` "
         f"on {study['hardware']} in {_dur(study['wall_s'])}.",
         "",
@@ -1000,8 +1038,8 @@ def render_report(study: dict[str, Any]) -> str:
             )
     else:
         why = (
-            "the default model is not available"
-            if "default" not in ev
+            f"the bundled model `{BUNDLED}` is not available"
+            if BUNDLED not in ev
             else "no validation split, no bad validation detection, or no threshold <= 1 "
             "reaches the target"
         )
@@ -1031,9 +1069,15 @@ def render_report(study: dict[str, Any]) -> str:
         if key not in study["requested"]:
             continue
         e = ev.get(key)
+        if e is None and key == BUNDLED:
+            L.append(
+                f"| {key} | {v.paper_name} | {_absent(key)} | | | | the command in {BUNDLED_CARD} "
+                f"(`mmrnet study --train` does not train it); pass `--checkpoint {key}=PATH` |"
+            )
+            continue
         if e is None:
             L.append(
-                f"| {key} | {v.paper_name} | not trained | | | | "
+                f"| {key} | {v.paper_name} | {_absent(key)} | | | | "
                 f"`mmrnet train {' '.join(v.train_args)} ...` (or `mmrnet study --train`) |"
             )
             continue
@@ -1058,19 +1102,16 @@ def render_report(study: dict[str, Any]) -> str:
         "| paper test box/mask | paper novel box/mask |",
         "|---|---|---|---|---|---|---|",
     ]
-    for key in ("rgb", "depth", "concat", "gated_nodel", "default"):
-        if key not in study["requested"]:
-            continue
+    for key in _table_rows(study, TABLE_A):
         p = PAPER["table1"].get(key)
         ref = (
             (f"{p['test'][0]} / {p['test'][1]}", f"{p['test-novel'][0]} / {p['test-novel'][1]}")
             if p
             else ("-", "-")
         )
-        label = f"{VARIANTS[key].label}{_status(study, key) if key in ev else ''}"
+        label = _row_label(study, key)
         if key not in ev:
-            L.append(f"| {label} | not trained | not trained | not trained | not trained "
-                     f"| {ref[0]} | {ref[1]} |")  # fmt: skip
+            L.append(f"| {label} | " + " | ".join([_absent(key)] * 4) + f" | {ref[0]} | {ref[1]} |")
             continue
         cells = [
             _f(_ap(study, key, s, "both", k))
@@ -1079,6 +1120,7 @@ def render_report(study: dict[str, Any]) -> str:
         ]
         L.append(f"| {label} | {' | '.join(cells)} | {ref[0]} | {ref[1]} |")
     L += [
+        *_bundled_note(study),
         *_figure(study, "table_a.png", "mask AP by variant"),
         "",
         "## Table B (paper Table 2): dynamic ensemble and missing modalities (test)",
@@ -1087,13 +1129,10 @@ def render_report(study: dict[str, Any]) -> str:
         "| depth off box AP | depth off mask AP |",
         "|---|---|---|---|---|---|---|---|---|",
     ]
-    for key in ("concat", "gated_nodel", "default"):
-        if key not in study["requested"]:
-            continue
-        p = PAPER["table2"][key]
-        label = f"{VARIANTS[key].label}{_status(study, key) if key in ev else ''}"
+    for key in _table_rows(study, TABLE_B):
+        label = _row_label(study, key)
         if key not in ev or "test" not in ev[key]["splits"]:
-            L.append(f"| {label} | " + " | ".join(["not trained"] * 8) + " |")
+            L.append(f"| {label} | " + " | ".join([_absent(key)] * 8) + " |")
         else:
             cells = [
                 _f(_ap(study, key, "test", "both", "box")),
@@ -1106,7 +1145,10 @@ def render_report(study: dict[str, Any]) -> str:
                 _f(_ap(study, key, "test", "depth_off", "mask")),
             ]
             L.append(f"| {label} | {' | '.join(cells)} |")
-        L.append(f"| *paper: {VARIANTS[key].paper_name}* | " + " | ".join(map(str, p)) + " |")
+        p = PAPER["table2"].get(key)
+        if p is not None:
+            L.append(f"| *paper: {VARIANTS[key].paper_name}* | " + " | ".join(map(str, p)) + " |")
+    L += _bundled_note(study)
     L += ["", *_retention_sentences(study), *_figure(study, "table_b.png", "conditions"), ""]
     L += _table_c(study)
     L += _reliability_md(study)
@@ -1122,13 +1164,53 @@ def render_report(study: dict[str, Any]) -> str:
     return "\n".join(L)
 
 
+def _table_rows(study: dict[str, Any], comparison: tuple[str, ...]) -> list[str]:
+    """The requested rows of a comparison table, then the bundled model as its extra row."""
+    return [k for k in (*comparison, BUNDLED) if k in study["requested"]]
+
+
+def _row_label(study: dict[str, Any], key: str) -> str:
+    """A table row's label; the bundled model's names the steps of its own schedule."""
+    e = study["variants"].get(key)
+    if key != BUNDLED:
+        return VARIANTS[key].label + ("" if e is None else _status(study, key))
+    return (
+        f"{BUNDLED} (bundled)"
+        if e is None
+        else f"{BUNDLED} (bundled, {e['checkpoint']['step']} steps)"
+    )
+
+
+def _tick(study: dict[str, Any], key: str) -> str:
+    """A figure's x tick: the variant key, with the bundled model's schedule spelled out."""
+    return _row_label(study, key) if key == BUNDLED else key
+
+
+def _absent(key: str) -> str:
+    """What a table cell says for a variant without a checkpoint."""
+    return "no checkpoint" if key == BUNDLED else "not trained"
+
+
+def _bundled_note(study: dict[str, Any]) -> list[str]:
+    """The sentence under Tables A/B that sets the bundled row apart from the comparison."""
+    if BUNDLED not in study["requested"]:
+        return []
+    steps = sorted({e["checkpoint"]["step"] for k, e in study["variants"].items() if k != BUNDLED})
+    at = f" (step {', '.join(map(str, steps))})" if steps else ""
+    return [
+        "",
+        f"*{_row_label(study, BUNDLED)}*: the bundled service model on its own schedule, shown "
+        f"for what that schedule buys; the rows above it share one schedule{at}, see *Runs*.",
+    ]
+
+
 def _figure(study: dict[str, Any], name: str, alt: str) -> list[str]:
     return ["", f"![{alt}]({name})"] if name in study.get("figures", []) else []
 
 
 def _retention_sentences(study: dict[str, Any]) -> list[str]:
     out = []
-    for key in ("concat", "gated_nodel", "default"):
+    for key in _table_rows(study, TABLE_B):
         both = _ap(study, key, "test")
         if both is None:
             continue
@@ -1138,15 +1220,15 @@ def _retention_sentences(study: dict[str, Any]) -> list[str]:
             if ratio is not None:
                 parts.append(f"{name} mask AP is {ratio:.0f}% of fused")
         if parts:
-            out.append(f"- {VARIANTS[key].label}: " + "; ".join(parts) + f" ({both:.1f}).")
+            out.append(f"- {_row_label(study, key)}: " + "; ".join(parts) + f" ({both:.1f}).")
     return out
 
 
 def _table_c(study: dict[str, Any]) -> list[str]:
-    d = study["variants"].get("default")
-    L = ["## Table C (paper Tables 3-5): MC score of the default model", ""]
+    d = study["variants"].get(BUNDLED)
+    L = ["## Table C (paper Tables 3-5): MC score of the bundled default model", ""]
     if d is None:
-        return [*L, "The default model is not trained.", ""]
+        return [*L, f"The bundled model has no checkpoint (`--checkpoint {BUNDLED}=PATH`).", ""]
     L += [
         "### By split (paper Table 3)",
         "",
@@ -1163,7 +1245,7 @@ def _table_c(study: dict[str, Any]) -> list[str]:
             f"| {_f(s['mc']['image_mask'], 100)} | {_f(s['mc']['mask'], 100)} "
             f"| {'-' if p is None else f'{p[0]} / {p[1]}'} |"
         )
-    vals = [_mc(study, "default", s) for s in ("train", "test", "test-novel")]
+    vals = [_mc(study, BUNDLED, s) for s in ("train", "test", "test-novel")]
     if None not in vals:
         L += [
             "",
@@ -1215,7 +1297,7 @@ def _reliability_md(study: dict[str, Any]) -> list[str]:
     rel = study.get("reliability")
     L = ["## Reliability indicator: MC vs confidence", ""]
     if not rel or not rel["by_split"]:
-        return [*L, "Not measured (the default model or the test split is missing).", ""]
+        return [*L, "Not measured (the bundled default model or the test split is missing).", ""]
     L += [
         f"Fused detections (score >= {study['score_threshold']}) are *bad* when their best mask "
         f"IoU with ground truth is < {GOOD_IOU}. AUROC: probability that a random bad "
@@ -1265,9 +1347,9 @@ def _faults_md(study: dict[str, Any]) -> list[str]:
     from model_export.faults import FAULTS
 
     faults = study.get("faults")
-    L = ["## Sensor faults (default model)", ""]
+    L = ["## Sensor faults (bundled default model)", ""]
     if not faults:
-        return [*L, "Not measured (the default model or the test split is missing).", ""]
+        return [*L, "Not measured (the bundled default model or the test split is missing).", ""]
     thr = study.get("reliability", {}).get("threshold", {}).get("mc_mask")
     n = study["scenes"].get("faults", 0)
     L += [
@@ -1317,7 +1399,7 @@ def _gates_md(study: dict[str, Any]) -> list[str]:
     g = study.get("gates")
     L = ["## Gate heatmaps (paper Figure 1)", ""]
     if not g or not g.get("summary"):
-        return [*L, "Not measured (needs the gated default model and the test split).", ""]
+        return [*L, "Not measured (needs the gated bundled default model and the test split).", ""]
     L += [
         f"Fused-pass gate weight per modality at stride 8, averaged over channels, for the first "
         f"{g['scenes']} test scenes (yellow high, purple low). An absent modality is masked out "
@@ -1374,8 +1456,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--train",
         action="store_true",
-        help="train (or resume) variants without a complete checkpoint into RUNS/<variant>, "
-        "with the schedule of an existing run unless --train-* say otherwise",
+        help="train (or resume) the comparison variants (all but the bundled default) without a "
+        "complete checkpoint into RUNS/<variant>, with the schedule of an existing comparison run "
+        "unless --train-* say otherwise",
     )
     parser.add_argument("--train-profile", help="mmrnet train --profile for --train (cpu, gpu)")
     parser.add_argument("--train-steps", type=int, help="mmrnet train --steps for --train")

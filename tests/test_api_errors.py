@@ -189,3 +189,12 @@ def test_timeout_is_504(make_client, scene_files) -> None:
 def test_unknown_route_and_method(client) -> None:
     assert_error(client.get("/v1/nope"), 404, "not_found")
     assert_error(client.get("/v1/segment"), 405, "method_not_allowed")
+
+
+def test_both_parts_bad_names_rgb_first(client) -> None:
+    """RGB and depth are decoded side by side; the error is still the one a sequential decode
+    would raise first, whichever thread finishes first."""
+    r = post(client, rgb=b"not an image", depth=b"\x00" * 64)
+    assert_error(r, 415, "rgb_unsupported_format")
+    r = post(client, rgb=png_claiming(64, 48)[:40], depth=b"junk")
+    assert_error(r, 400, "rgb_corrupt")

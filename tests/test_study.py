@@ -2,7 +2,8 @@
 
 The end-to-end tests run on 3 tiny generated scenes and a model trained for a few steps, so the
 numbers are meaningless; what is checked is that the study runs, reports missing variants as
-"not trained" and trains a missing one with the reference run's schedule.
+"not trained", trains a missing one with the schedule of a comparison run (never the bundled
+default's, which it never trains) and keeps the bundled default out of the method comparison.
 """
 
 from __future__ import annotations
@@ -17,6 +18,7 @@ import pytest
 from model_export.data.augment import SceneArrays
 from model_export.faults import FAULTS, apply_fault, valid_depth
 from model_export.study import (
+    VARIANTS,
     auroc,
     choose_threshold,
     flag_stats,
@@ -212,17 +214,26 @@ def tiny(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
 def _study(tiny: dict[str, Path], out: Path, *extra: str) -> dict:
     from service.cli import main
 
-    argv = ["study", "--data-root", str(tiny["data"]), "--out", str(out),
-            "--checkpoint", f"default={tiny['default']}", "--limit", "3", "--fault-scenes", "2",
-            "--gate-scenes", "1", "--threads", "1", *extra]  # fmt: skip
+    argv = ["study", "--data-root", str(tiny["data"]), "--out", str(out), "--limit", "3",
+            "--fault-scenes", "2", "--gate-scenes", "1", "--threads", "1", *extra]  # fmt: skip
     assert main(argv) == 0
     assert (out / "report.md").is_file()
     return json.loads((out / "study.json").read_text())
 
 
+def _table(report: str, name: str) -> list[str]:
+    """The lines of one report section, e.g. "Table A"."""
+    return report.split(f"## {name}")[1].split("\n## ")[0].splitlines()
+
+
+def _row(lines: list[str], label: str) -> str:
+    return next(line for line in lines if line.startswith(f"| {label}"))
+
+
 def test_study_reports_missing_variants_as_not_trained(tiny: dict[str, Path]) -> None:
     out = tiny["root"] / "out"
-    study = _study(tiny, out, "--runs", str(tiny["root"] / "no-runs"))
+    study = _study(tiny, out, "--runs", str(tiny["root"] / "no-runs"),
+                   "--checkpoint", f"default={tiny['default']}")  # fmt: skip
     assert list(study["variants"]) == ["default"]
     default = study["variants"]["default"]
     assert set(default["splits"]) == {"train", "val", "test", "test-novel"}
@@ -232,14 +243,19 @@ def test_study_reports_missing_variants_as_not_trained(tiny: dict[str, Path]) ->
     assert study["faults"]["rgb_black"]["on"]["modes"] == {"depth_only": 2}
     assert study["faults"]["rgb_black"]["off"]["modes"] == {"fused": 2}
     assert study["faults"]["depth_zeroed"]["on"]["modes"] == {"rgb_only": 2}
-    assert {c["id"]: c["verdict"] for c in study["claims"]}["A1"] == "not measurable"
+    verdicts = {c["id"]: c["verdict"] for c in study["claims"]}
+    # method claims need the same-schedule runs: the bundled default does not stand in
+    assert {verdicts[k] for k in ("A1", "B3", "B4", "B5", "B6")} == {"not measurable"}
     report = (out / "report.md").read_text()
-    table_a = report.split("## Table A")[1].split("## Table B")[0]
-    for label in ("RGB only", "depth only", "concat fusion", "gated (MSG) fusion"):
-        row = next(line for line in table_a.splitlines() if line.startswith(f"| {label}"))
-        assert row.count("not trained") == 4, row
-    default_row = next(line for line in table_a.splitlines() if "dynamic ensemble" in line)
-    assert "not trained" not in default_row
+    table_a, table_b = _table(report, "Table A"), _table(report, "Table B")
+    for label in ("RGB only", "depth only", "concat fusion", "gated (MSG) fusion",
+                  "gated + dynamic ensemble"):  # fmt: skip
+        assert _row(table_a, label).count("not trained") == 4, label
+    for label in ("concat fusion", "gated (MSG) fusion", "gated + dynamic ensemble"):
+        assert _row(table_b, label).count("not trained") == 8, label
+    for table in (table_a, table_b):  # the bundled model: an extra row, labelled with its steps
+        row = _row(table, "default (bundled, 6 steps)")
+        assert "not trained" not in row and "n/a" not in row.split("|")[2]
     for figure in ("gates.png", "faults.png", "table_a.png", *study["figures"]):
         assert (out / figure).stat().st_size > 0
 
@@ -250,46 +266,136 @@ def test_study_trains_a_missing_variant_with_the_reference_schedule(
     from model_export.study import read_meta
 
     runs = tiny["root"] / "runs"
+    # the tiny run stands in for a finished same-schedule run; the bundled default is missing
     study = _study(tiny, tiny["root"] / "out-train", "--runs", str(runs), "--train",
-                   "--variants", "rgb", "default", "--fault-scenes", "0")  # fmt: skip
-    assert (runs / "rgb" / "last.pt").is_file()
+                   "--checkpoint", f"gated={tiny['default']}",
+                   "--variants", "rgb", "gated", "default", "--fault-scenes", "0")  # fmt: skip
+    assert (runs / "rgb" / "last.pt").is_file() and not (runs / "default").exists()
     meta, ref = read_meta(runs / "rgb" / "last.pt"), read_meta(tiny["default"])
     assert meta["config"]["variant"] == "rgb"
     for key in ("steps", "size", "seed", "batch_size", "lr", "profile"):
         assert meta["settings"][key] == ref["settings"][key], key
+    assert list(study["trained_now"]) == ["rgb"]
     assert study["trained_now"]["rgb"][:1] == ["train"]
-    assert set(study["variants"]) == {"rgb", "default"}
+    assert set(study["variants"]) == {"rgb", "gated"}
     assert set(study["variants"]["rgb"]["splits"]) == {"test", "test-novel"}
     assert "faults" not in study
+    report = (tiny["root"] / "out-train" / "report.md").read_text()
+    runs_row = _row(_table(report, "Runs"), "default")
+    assert "no checkpoint" in runs_row and "models/mmrnet_default.json" in runs_row
+    assert "no checkpoint" in _row(_table(report, "Table A"), "default (bundled)")
+
+
+def test_train_skips_default_and_takes_the_schedule_of_a_comparison_run(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    import argparse
+    import os
+
+    import service.cli
+    from model_export import study
+
+    runs = tmp_path / "runs"
+    settings = {  # the bundled default's long schedule and a same-schedule run's short one
+        "default": {"steps": 6000, "profile": "cpu", "size": (240, 320), "seed": 0},
+        "gated_nodel": {"steps": 1000, "profile": "cpu", "size": (240, 320), "seed": 0},
+    }
+    metas = {k: {"step": 10, "elapsed_s": 1.0, "settings": v} for k, v in settings.items()}
+    for key in metas:  # unfinished and not written recently: --train would resume them
+        path = runs / key / "last.pt"
+        path.parent.mkdir(parents=True)
+        path.touch()
+        old = path.stat().st_mtime - 2 * study.BUSY_RUN_S
+        os.utime(path, (old, old))
+    monkeypatch.setattr(study, "read_meta", lambda path: metas[path.parent.name])
+    calls: list[list[str]] = []
+    monkeypatch.setattr(service.cli, "main", lambda argv: calls.append(argv) or 0)
+    parser = argparse.ArgumentParser()
+    study.add_arguments(parser)
+
+    def train(*present: str) -> dict[str, list[str]]:
+        args = parser.parse_args(["--runs", str(runs), "--data-root", str(tmp_path / "data")])
+        checkpoints = {k: runs / k / "last.pt" if k in present else None for k in VARIANTS}
+        return study.train_missing(args, checkpoints)
+
+    commands = train("default", "gated_nodel")
+    assert "gated" in VARIANTS and set(commands) == set(VARIANTS) - {"default"}
+    for key, argv in commands.items():
+        assert argv[argv.index("--steps") + 1] == "1000", key  # gated_nodel's, not default's
+        assert argv[-len(VARIANTS[key].train_args) :] == list(VARIANTS[key].train_args)
+    assert commands["gated"][-2:] == ["--variant", "gated"]
+    calls.clear()
+    commands = train("default")  # no comparison run: the --train-* options and defaults
+    assert set(commands) == set(VARIANTS) - {"default"} and len(calls) == len(commands)
+    assert all("--steps" not in argv for argv in commands.values())
 
 
 # -- claims and exact passes ----------------------------------------------------------------------
-def _variant(ap: dict[str, float], mc_mask: float) -> dict:
+def _variant(ap: dict[str, float], mc_mask: float, step: int = 1000) -> dict:
     split = {
         "num_scenes": 10,
         "ap": {c: {"box_ap": v, "mask_ap": v} for c, v in ap.items()},
-        "mc": {"image_box": mc_mask, "image_mask": mc_mask, "by_material": {}},
+        "mc": {"image_box": mc_mask, "image_mask": mc_mask, "mask": mc_mask, "by_material": {}},
     }
-    return {"splits": {"test": split}, "checkpoint": {"complete": True}, "warnings": []}
+    checkpoint = {"path": "last.pt", "step": step, "steps": step, "elapsed_s": 60.0,
+                  "hardware": "CPU", "command": "mmrnet train", "complete": True}  # fmt: skip
+    return {"splits": {"test": split}, "checkpoint": checkpoint, "warnings": []}
+
+
+def _method_study() -> dict:
+    """gated_nodel and gated on one schedule; the bundled default contradicts every B claim."""
+    return {
+        "variants": {
+            "gated_nodel": _variant({"both": 50.0, "rgb_off": 1.0, "depth_off": 40.0}, 0.4),
+            "gated": _variant({"both": 49.0, "rgb_off": 40.0, "depth_off": 30.0}, 0.8),
+            "default": _variant({"both": 10.0, "rgb_off": 0.0, "depth_off": 10.0}, 0.1, 6000),
+        }
+    }
 
 
 def test_claims_are_generated_from_the_numbers() -> None:
     from model_export.study import claims
 
-    study = {
-        "variants": {
-            "gated_nodel": _variant({"both": 50.0, "rgb_off": 1.0, "depth_off": 40.0}, 0.4),
-            "default": _variant({"both": 49.0, "rgb_off": 40.0, "depth_off": 30.0}, 0.8),
-        }
-    }
+    study = _method_study()
     verdicts = {c["id"]: c for c in claims(study)}
     assert verdicts["B1"]["verdict"] == "matches" and "(2%)" in verdicts["B1"]["ours"]
     assert verdicts["B3"]["verdict"] == "matches" and "(82%)" in verdicts["B3"]["ours"]
     assert verdicts["B4"]["verdict"] == "differs"  # depth off keeps 61% < 80%
     assert verdicts["B5"]["verdict"] == "matches" and verdicts["B6"]["verdict"] == "matches"
+    assert verdicts["B5"]["ours"] == "mask MC 80.0 vs 40.0"  # gated vs gated_nodel
     assert verdicts["B2"]["verdict"] == "not measurable"  # concat not trained
     study["variants"]["gated_nodel"]["splits"]["test"]["ap"]["rgb_off"]["mask_ap"] = 45.0
     assert {c["id"]: c["verdict"] for c in claims(study)}["B1"] == "differs"
+    del study["variants"]["gated"]  # the bundled default never stands in for the method
+    verdicts = {c["id"]: c["verdict"] for c in claims(study)}
+    assert {verdicts[k] for k in ("B3", "B4", "B5", "B6")} == {"not measurable"}
+
+
+def test_tables_compare_gated_and_show_default_as_an_extra_row() -> None:
+    from model_export.study import claims, render_report
+
+    study = _method_study()
+    study.update(generated="now", command="mmrnet study", hardware="CPU", wall_s=1.0,
+                 score_threshold=0.5, service_default_mc_mask=0.7, requested=list(VARIANTS),
+                 scenes={"test": 10})  # fmt: skip
+    study["claims"] = claims(study)
+    report = render_report(study)
+    table_a, table_b = _table(report, "Table A"), _table(report, "Table B")
+    rows = [line.split(" | ")[0] for line in table_a if line.startswith("| ")][1:]  # no header
+    comparison = ("rgb", "depth", "concat", "gated_nodel", "gated")
+    assert rows == [f"| {VARIANTS[k].label}" for k in comparison] + [
+        "| default (bundled, 6000 steps)"
+    ]
+    assert _row(table_a, "gated + dynamic ensemble").split(" | ")[1:3] == ["49.0", "49.0"]
+    assert _row(table_b, "gated + dynamic ensemble").split(" | ")[1:5] == ["49.0", "80.0"] * 2
+    # the paper's MSG Fusion + dynamic ensemble values belong to gated; default has none
+    paper = [i for i, line in enumerate(table_b) if "paper: MSG Fusion + dynamic" in line]
+    assert len(paper) == 1 and table_b[paper[0] - 1].startswith("| gated + dynamic ensemble")
+    assert "80.2" in table_b[paper[0]]
+    default = _row(table_b, "default (bundled, 6000 steps)")
+    assert default.split(" | ")[1:3] == ["10.0", "10.0"]
+    note = "*default (bundled, 6000 steps)*: the bundled service model on its own schedule"
+    assert note in "\n".join(table_b) and "share one schedule (step 1000)" in "\n".join(table_b)
 
 
 def test_concat_passes_are_truly_unimodal() -> None:
