@@ -38,6 +38,7 @@ from model_export.predict import OnnxPredictor, TorchPredictor  # noqa: E402
 from model_export.training import load_checkpoint  # noqa: E402
 
 BOTH = np.array([1, 1], np.float32)
+SETTLE_S = 0.05
 PRESENCES = (BOTH, np.array([1, 0], np.float32), np.array([0, 1], np.float32))
 
 
@@ -76,6 +77,10 @@ def main() -> None:
             fn()
         for _ in range(args.reps):
             for name, fn in variants.items():
+                # Let the previous variant's idle threads (torch's OpenMP pool spins after a
+                # parallel region) go to sleep first, so no variant runs against another's
+                # spinning workers.
+                time.sleep(SETTLE_S)
                 t0 = time.perf_counter()
                 fn()
                 times[name].append(time.perf_counter() - t0)

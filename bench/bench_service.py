@@ -1,9 +1,10 @@
 """Service benchmarks, measured side by side in one run on this machine.
 
 1. Service overhead (decode, health, preprocess, mask paste + RLE, MC, JSON) as a share of
-   model time, for a 480x640 upload (goal <= 10%).
+   model time, for a 480x640 upload with PNG and with JPEG RGB (goal <= 10%).
 2. MC computation (box + mask, two modalities) at 50 fused objects.
-3. Requests/s at saturation through real HTTP (uvicorn, one worker) vs the raw model's rate.
+3. Requests/s at saturation through real HTTP (uvicorn, one worker) vs the raw model's rate,
+   with one 2-thread pipeline and with two 1-thread pipelines.
 
     .venv/bin/python bench/bench_service.py [--model models/mmrnet_default.onnx] [--seconds 15]
 """
@@ -120,8 +121,11 @@ def raw_model_rate(model: OnnxModel, seconds: float) -> float:
     return n / (time.perf_counter() - t0)
 
 
-def http_rate(model_path: Path, seconds: float, clients: int, threads: int) -> tuple[float, dict]:
-    """Requests/s of POST /v1/segment (480x640) at saturation, through uvicorn on localhost."""
+def http_rate(
+    model_path: Path, seconds: float, clients: int, threads: int, concurrency: int
+) -> tuple[float, dict]:
+    """Requests/s of POST /v1/segment (480x640) at saturation, through uvicorn on localhost,
+    with ``concurrency`` pipelines of ``threads`` onnxruntime threads each."""
     import httpx
 
     port = 18765
@@ -131,6 +135,7 @@ def http_rate(model_path: Path, seconds: float, clients: int, threads: int) -> t
         "MMRNET_PORT": str(port),
         "MMRNET_HOST": "127.0.0.1",
         "MMRNET_INTRA_OP_THREADS": str(threads),
+        "MMRNET_MAX_CONCURRENCY": str(concurrency),
         "MMRNET_MAX_QUEUE": str(clients * 2),
         "MMRNET_LOG_LEVEL": "warning",
     }
@@ -215,11 +220,16 @@ def main() -> int:
 
     raw = raw_model_rate(model, args.seconds)
     del model  # free the cores for the server
-    rps, codes = http_rate(args.model, args.seconds, args.clients, args.threads)
-    print(f"\n[3] saturation, {args.clients} clients, one uvicorn worker, max_concurrency 1:")
-    print(f"    raw model      {raw:6.2f} runs/s")
-    print(f"    HTTP service   {rps:6.2f} requests/s (codes {codes})")
-    print(f"    ratio          {rps / raw:.2f} of the raw model rate")
+    print(f"\n[3] saturation, {args.clients} clients, one uvicorn worker:")
+    print(f"    raw model ({args.threads} threads, one call at a time)  {raw:6.2f} runs/s")
+    # Latency-first (one pipeline using every thread) vs throughput-first (one pipeline per
+    # core, single-threaded): MMRNET_MAX_CONCURRENCY x MMRNET_INTRA_OP_THREADS.
+    for concurrency, threads in ((1, args.threads), (args.threads, 1)):
+        rps, codes = http_rate(args.model, args.seconds, args.clients, threads, concurrency)
+        print(
+            f"    HTTP, max_concurrency {concurrency} x {threads} intra-op threads: "
+            f"{rps:6.2f} requests/s = {rps / raw:.2f} of the raw model rate (codes {codes})"
+        )
     return 0
 
 
