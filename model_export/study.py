@@ -1221,7 +1221,35 @@ def _retention_sentences(study: dict[str, Any]) -> list[str]:
                 parts.append(f"{name} mask AP is {ratio:.0f}% of fused")
         if parts:
             out.append(f"- {_row_label(study, key)}: " + "; ".join(parts) + f" ({both:.1f}).")
-    return out
+    return [*out, *_dominant_modality_sentence(study)]
+
+
+def _dominant_modality_sentence(study: dict[str, Any]) -> list[str]:
+    """Which modality carries our data, and so which one's loss the no-ensemble fusions feel.
+
+    The paper's collapse is with RGB off because RGB is its stronger modality; the test is
+    the same with the roles read from our own single-modality baselines (Table A).
+    """
+    rgb, depth = _ap(study, "rgb", "test"), _ap(study, "depth", "test")
+    if rgb is None or depth is None:
+        return []
+    strong, weak = ("depth", "RGB") if depth > rgb else ("RGB", "depth")
+    cond = "depth_off" if strong == "depth" else "rgb_off"
+    kept = {
+        key: _pct(_ap(study, key, "test", cond), _ap(study, key, "test"))
+        for key in ("concat", "gated_nodel", "gated")
+    }
+    if any(v is None for v in kept.values()):
+        return []
+    return [
+        "",
+        f"In our data {strong} is the stronger single modality (test mask AP {strong}-only "
+        f"{max(rgb, depth):.1f} vs {weak}-only {min(rgb, depth):.1f}; the paper's RGB is), so "
+        f"the loss that hurts the fusions trained without dynamic ensemble is {strong} off: "
+        f"they keep {kept['concat']:.0f}% (concat) and {kept['gated_nodel']:.0f}% (gated) of "
+        f"their fused mask AP, against {kept['gated']:.0f}% with dynamic ensemble. That is the "
+        "paper's RGB-off collapse with the roles of the modalities swapped.",
+    ]
 
 
 def _table_c(study: dict[str, Any]) -> list[str]:

@@ -414,3 +414,20 @@ def test_concat_passes_are_truly_unimodal() -> None:
     for name, presence in (("depth", [0, 1]), ("rgb", [1, 0])):
         direct = fused_only(rgb, depth, np.array(presence, np.float32)).passes["fused"]
         np.testing.assert_allclose(both.passes[name].scores, direct.scores, rtol=1e-5)
+
+
+def test_the_collapse_is_read_with_our_stronger_modality_off() -> None:
+    from model_export.study import _dominant_modality_sentence
+
+    study = _method_study()
+    assert _dominant_modality_sentence(study) == []  # no single-modality baselines yet
+    study["variants"]["rgb"] = _variant({"both": 20.0, "rgb_off": 0.0, "depth_off": 20.0}, 0.5)
+    study["variants"]["depth"] = _variant({"both": 30.0, "rgb_off": 30.0, "depth_off": 0.0}, 0.5)
+    study["variants"]["concat"] = _variant({"both": 40.0, "rgb_off": 35.0, "depth_off": 8.0}, 0.5)
+    text = "\n".join(_dominant_modality_sentence(study))
+    assert "depth is the stronger single modality" in text and "depth-only 30.0" in text
+    # depth off: concat keeps 8/40, gated_nodel 40/50, gated 30/49
+    assert "keep 20% (concat) and 80% (gated)" in text and "against 61% with dynamic" in text
+    study["variants"]["rgb"]["splits"]["test"]["ap"]["both"]["mask_ap"] = 35.0
+    text = "\n".join(_dominant_modality_sentence(study))
+    assert "RGB is the stronger" in text and "keep 88% (concat) and 2% (gated)" in text
