@@ -1,9 +1,10 @@
 """MMRNet: modality backbones -> fusion -> one FPN -> RPN -> box and mask heads.
 
-The forward pass is split in two so that the three passes of an MC-scored request
-(fused, RGB-only, depth-only) share one computation of each backbone:
-``extract`` runs the backbones, ``detect`` runs fusion and everything after it
-for a given modality presence.
+The forward pass is split so that the three passes of an MC-scored request (fused,
+RGB-only, depth-only) share one computation of each backbone: ``extract`` runs the
+backbones, ``fuse`` applies a modality presence and fuses, ``heads`` runs the FPN, RPN
+and RoI heads on a batch. ``detect`` is one pass (training, evaluation of one condition);
+``detect_passes`` is the MC-scored call, the passes' heads run as one batch.
 """
 
 from __future__ import annotations
