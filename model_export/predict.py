@@ -11,6 +11,7 @@ from pathlib import Path
 
 import numpy as np
 
+from model_export.export import GATE_SCALE
 from service.inference.session import PASSES, ModelOutput, OnnxModel, PassOutput
 
 
@@ -38,7 +39,7 @@ class TorchPredictor:
             name: PassOutput(d["boxes"].numpy(), d["scores"].numpy(), d["masks"][:, 0].numpy())
             for name, d in detections.items()
         }
-        gates = weights["1"][0].mean(dim=1).numpy() if "1" in weights else None
+        gates = weights[GATE_SCALE][0].mean(dim=1).numpy() if GATE_SCALE in weights else None
         return ModelOutput(out, gates)
 
 

@@ -782,6 +782,11 @@ def _pct(part: float | None, whole: float | None) -> float | None:
     return 100.0 * part / whole
 
 
+def _kept(study: dict[str, Any], key: str, cond: str) -> float | None:
+    """Test mask AP of ``key`` under ``cond`` (rgb_off, depth_off) as a % of its fused AP."""
+    return _pct(_ap(study, key, "test", cond), _ap(study, key, "test"))
+
+
 def _claim(
     cid: str, text: str, paper: str, ours: str | None, ok: bool | None, criterion: str
 ) -> dict[str, Any]:
@@ -857,7 +862,7 @@ def claims(study: dict[str, Any]) -> list[dict[str, Any]]:
         )
     both, off = _ap(study, "gated", "test"), _ap(study, "gated", "test", "rgb_off")
     ratio = _pct(off, both)
-    base = _pct(_ap(study, "gated_nodel", "test", "rgb_off"), _ap(study, "gated_nodel", "test"))
+    base = _kept(study, "gated_nodel", "rgb_off")
     out.append(
         _claim(
             "B3",
@@ -1216,7 +1221,7 @@ def _retention_sentences(study: dict[str, Any]) -> list[str]:
             continue
         parts = []
         for cond, name in (("rgb_off", "RGB-off"), ("depth_off", "depth-off")):
-            ratio = _pct(_ap(study, key, "test", cond), both)
+            ratio = _kept(study, key, cond)
             if ratio is not None:
                 parts.append(f"{name} mask AP is {ratio:.0f}% of fused")
         if parts:
@@ -1235,10 +1240,7 @@ def _dominant_modality_sentence(study: dict[str, Any]) -> list[str]:
         return []
     strong, weak = ("depth", "RGB") if depth > rgb else ("RGB", "depth")
     cond = "depth_off" if strong == "depth" else "rgb_off"
-    kept = {
-        key: _pct(_ap(study, key, "test", cond), _ap(study, key, "test"))
-        for key in ("concat", "gated_nodel", "gated")
-    }
+    kept = {key: _kept(study, key, cond) for key in ("concat", "gated_nodel", "gated")}
     if any(v is None for v in kept.values()):
         return []
     return [

@@ -33,7 +33,6 @@ Detections = list[dict[str, torch.Tensor]]
 IN_CHANNELS = {"rgb": 3, "depth": 1}
 # The passes of an MC-scored call, as masks on the request's presence of (rgb, depth).
 PASS_PRESENCE = {"fused": (1.0, 1.0), "rgb": (1.0, 0.0), "depth": (0.0, 1.0)}
-PASSES = tuple(PASS_PRESENCE)
 
 
 class MMRNet(nn.Module):
@@ -145,10 +144,9 @@ class MMRNet(nn.Module):
         presence: torch.Tensor,
         image_shape: tuple[int, int],
         targets: list[dict[str, torch.Tensor]] | None = None,
-        unimodal: bool = False,
     ) -> tuple[Detections, dict[str, torch.Tensor], dict[str, torch.Tensor]]:
         """Fusion -> heads for one modality presence: (detections, losses, gate weights)."""
-        fused, gate_weights = self.fuse(features, presence, unimodal)
+        fused, gate_weights = self.fuse(features, presence)
         detections, losses = self.heads(fused, image_shape, targets)
         return detections, losses, gate_weights
 
@@ -157,7 +155,7 @@ class MMRNet(nn.Module):
         features: list[Features],
         presence: torch.Tensor,
         image_shape: tuple[int, int],
-        passes: tuple[str, ...] = PASSES,
+        passes: tuple[str, ...] = tuple(PASS_PRESENCE),
     ) -> tuple[dict[str, dict[str, torch.Tensor]], dict[str, torch.Tensor]]:
         """The passes of one image (``presence`` [1, 2]) from one extraction.
 

@@ -1,10 +1,13 @@
-"""Helpers shared by the operations tests: the metric contract and PromQL name extraction."""
+"""Helpers shared by the operations tests: the metric contract, PromQL name extraction, and
+running a checker tool."""
 
 from __future__ import annotations
 
 import re
+import subprocess
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 REPO = Path(__file__).resolve().parents[2]
 CONTRACTS = REPO / "docs" / "contracts.md"
@@ -151,3 +154,12 @@ def grafana_to_promql(expr: str) -> str:
     expr = expr.replace("$__rate_interval", "1m").replace("$__interval", "1m")
     expr = expr.replace("$__range", "1h")
     return re.sub(r"\$\{?[A-Za-z_][A-Za-z0-9_]*\}?", ".*", expr)
+
+
+def run_ok(argv: list[str], timeout: float = 60, **kwargs: Any) -> subprocess.CompletedProcess[str]:
+    """Run a command and assert it exits 0, with the tail of its output as the message."""
+    result = subprocess.run(
+        argv, capture_output=True, text=True, timeout=timeout, check=False, **kwargs
+    )
+    assert result.returncode == 0, (result.stdout + result.stderr)[-4000:]
+    return result

@@ -4,7 +4,6 @@ only metrics the service exports (docs/contracts.md section 4), parsed by promto
 from __future__ import annotations
 
 import json
-import subprocess
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
@@ -20,6 +19,7 @@ from ops_helpers import (
     contract_metrics,
     grafana_to_promql,
     metric_names,
+    run_ok,
 )
 
 
@@ -129,14 +129,7 @@ def test_dashboard_queries_parse(promtool: str, tmp_path: Path) -> None:
     ]
     path = tmp_path / "grafana_queries.yml"
     path.write_text(yaml.safe_dump({"groups": [{"name": "grafana", "rules": rules}]}))
-    result = subprocess.run(
-        [promtool, "check", "rules", str(path)],
-        capture_output=True,
-        text=True,
-        timeout=60,
-        check=False,
-    )
-    assert result.returncode == 0, result.stdout + result.stderr
+    run_ok([promtool, "check", "rules", str(path)])
 
 
 @pytest.mark.parametrize(

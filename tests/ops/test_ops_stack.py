@@ -24,6 +24,7 @@ from ops_helpers import (
     contract_metrics,
     grafana_to_promql,
     metric_names,
+    run_ok,
 )
 from ops_live import (
     LiveService,
@@ -43,7 +44,7 @@ def exposition_families(text: str) -> dict[str, str]:
 
 
 def test_smoke_script_passes(live_service: LiveService, sample: Sample) -> None:
-    result = subprocess.run(
+    result = run_ok(
         [
             "bash",
             str(REPO / "scripts" / "smoke.sh"),
@@ -51,13 +52,9 @@ def test_smoke_script_passes(live_service: LiveService, sample: Sample) -> None:
             str(sample.rgb),
             str(sample.depth),
         ],
-        capture_output=True,
-        text=True,
         timeout=180,
-        check=False,
         env={**os.environ, "SMOKE_READY_TIMEOUT": "30"},
     )
-    assert result.returncode == 0, result.stdout + result.stderr
     assert "smoke test passed" in result.stdout
 
 
