@@ -7,6 +7,7 @@ For one checkpoint, at its input size, on real scenes:
   (goal <= 1.8x fused-only)
 - three independent full passes (the naive way to get the same three outputs, ~3x)
 - eager torch fused-only pass vs onnxruntime (goal: onnxruntime >= 1.5x faster)
+- both exports again with GroupNorm in torch's own ONNX form, against ours (model/norm.py)
 
 Timings are interleaved round-robin so that background load hits every variant alike.
 
@@ -22,6 +23,7 @@ import tempfile
 import time
 from collections.abc import Callable
 from pathlib import Path
+from unittest import mock
 
 import numpy as np
 
@@ -34,12 +36,23 @@ from model_export.export import (  # noqa: E402
     export_onnx,
     test_time_overrides,
 )
+from model_export.model import MMRNet  # noqa: E402
+from model_export.model.norm import GroupNorm  # noqa: E402
 from model_export.predict import OnnxPredictor, TorchPredictor  # noqa: E402
 from model_export.training import load_checkpoint  # noqa: E402
 
 BOTH = np.array([1, 1], np.float32)
-SETTLE_S = 0.05
+TIMED_PER_ROUND = 2
 PRESENCES = (BOTH, np.array([1, 0], np.float32), np.array([0, 1], np.float32))
+
+
+def export_both(model: MMRNet, folder: Path, threads: int) -> tuple[OnnxPredictor, OnnxPredictor]:
+    """The fused-only and the MC-scored (three-pass) export of ``model``, loaded."""
+    folder.mkdir(parents=True, exist_ok=True)
+    fused_path, mc_path = folder / "fused.onnx", folder / "mc.onnx"
+    export_onnx(model, fused_path, ("fused",), "bench", "0")
+    export_onnx(model, mc_path, ("fused", "rgb", "depth"), "bench", "0")
+    return OnnxPredictor(fused_path, threads), OnnxPredictor(mc_path, threads)
 
 
 def main() -> None:
@@ -57,11 +70,10 @@ def main() -> None:
     model, _ = load_checkpoint(args.checkpoint, test_time_overrides(args))
     c = model.config
     with tempfile.TemporaryDirectory() as tmp:
-        fused_path, mc_path = Path(tmp) / "fused.onnx", Path(tmp) / "mc.onnx"
-        export_onnx(model, fused_path, ("fused",), "bench", "0")
-        export_onnx(model, mc_path, ("fused", "rgb", "depth"), "bench", "0")
-        fused = OnnxPredictor(fused_path, args.threads)
-        mc = OnnxPredictor(mc_path, args.threads)
+        fused, mc = export_both(model, Path(tmp), args.threads)
+        # The same model with GroupNorm in torch's own export form (InstanceNormalization).
+        with mock.patch.object(GroupNorm, "forward", torch.nn.GroupNorm.forward):
+            fused_torch_gn, mc_torch_gn = export_both(model, Path(tmp) / "torch_gn", args.threads)
         eager = TorchPredictor(model, passes=("fused",))
         sample = BinPickingDataset(args.data, (c.input_height, c.input_width))[0]
         x = (sample.rgb, sample.depth)
@@ -71,36 +83,48 @@ def main() -> None:
             "MC-scored: 3 passes, shared backbones": lambda: mc(*x, BOTH),
             "3 independent full passes": lambda: [fused(*x, p) for p in PRESENCES],
             "fused-only (eager torch)": lambda: eager(*x, BOTH),
+            "fused-only, torch's GroupNorm export": lambda: fused_torch_gn(*x, BOTH),
+            "MC-scored, torch's GroupNorm export": lambda: mc_torch_gn(*x, BOTH),
         }
         times: dict[str, list[float]] = {name: [] for name in variants}
         for fn in variants.values():  # warm-up
             fn()
         for _ in range(args.reps):
             for name, fn in variants.items():
-                # Let the previous variant's idle threads (torch's OpenMP pool spins after a
-                # parallel region) go to sleep first, so no variant runs against another's
-                # spinning workers.
-                time.sleep(SETTLE_S)
-                t0 = time.perf_counter()
+                # An untimed call first: it absorbs the previous variant's still-spinning
+                # threads (torch's OpenMP pool spins after a parallel region), so each variant
+                # is timed warm, back to back, as a loaded service runs it. (Sleeping
+                # instead lets this VM's idle vCPUs be descheduled, which slows every variant
+                # unevenly.)
                 fn()
-                times[name].append(time.perf_counter() - t0)
+                for _ in range(TIMED_PER_ROUND):
+                    t0 = time.perf_counter()
+                    fn()
+                    times[name].append(time.perf_counter() - t0)
         n = len(mc(*x, BOTH).passes["fused"].scores)
 
     med = {name: statistics.median(t) for name, t in times.items()}
     base = med["fused-only (onnxruntime)"]
     print(f"{c.variant} model, {c.rpn_post_nms_test} proposals, input {c.input_height}x"
-          f"{c.input_width}, {args.threads} threads, {args.reps} interleaved reps, "
+          f"{c.input_width}, {args.threads} threads, {args.reps} interleaved rounds of "
+          f"{TIMED_PER_ROUND} timed calls, "
           f"{n} fused detections on the scene")  # fmt: skip
     print(f"{'variant':40s} {'median ms':>10s} {'x fused':>8s}")
     for name, m in med.items():
         print(f"{name:40s} {m * 1000:10.1f} {m / base:8.2f}")
     print()
     print(f"fused-only pass: {base:.3f} s (goal <= 0.15 s)")
-    mc_ratio = med["MC-scored: 3 passes, shared backbones"] / base
+    mc_name = "MC-scored: 3 passes, shared backbones"
+    mc_ratio = med[mc_name] / base
     print(f"MC-scored / fused-only: {mc_ratio:.2f}x (goal <= 1.8x)")
     print(f"3 independent passes / fused-only: {med['3 independent full passes'] / base:.2f}x")
     print(
         f"eager torch / onnxruntime: {med['fused-only (eager torch)'] / base:.2f}x (goal >= 1.5x)"
+    )
+    torch_gn = med["fused-only, torch's GroupNorm export"] / base
+    torch_gn_mc = med["MC-scored, torch's GroupNorm export"] / med[mc_name]
+    print(
+        f"torch's GroupNorm export / ours: fused-only {torch_gn:.2f}x, MC-scored {torch_gn_mc:.2f}x"
     )
 
 

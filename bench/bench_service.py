@@ -188,6 +188,7 @@ def main() -> int:
     args = ap.parse_args()
 
     settings = Settings(model_path=args.model, intra_op_threads=args.threads)
+    cv2.setNumThreads(settings.opencv_threads)  # as the service's lifespan does
     model = OnnxModel(args.model, intra_op_threads=args.threads)
     model.warmup(2)
     info = model.info

@@ -24,6 +24,10 @@ class Settings(BaseSettings):
     intra_op_threads: int = Field(2, ge=1)
     inter_op_threads: int = Field(1, ge=1)
     providers: list[str] = ["CPUExecutionProvider"]
+    # OpenCV threads per call. The service already runs a request's RGB and depth side by
+    # side; OpenCV's own pool on top of that only contends (measured: both chains 10.7 ms
+    # with OpenCV's default vs 8.8 ms with 1 at 480x640).
+    opencv_threads: int = Field(1, ge=1)
     warmup_runs: int = Field(2, ge=0)
 
     # --- server -------------------------------------------------------------------------

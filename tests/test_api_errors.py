@@ -198,3 +198,15 @@ def test_both_parts_bad_names_rgb_first(client) -> None:
     assert_error(r, 415, "rgb_unsupported_format")
     r = post(client, rgb=png_claiming(64, 48)[:40], depth=b"junk")
     assert_error(r, 400, "rgb_corrupt")
+
+
+def test_rgb_errors_found_while_decoding_still_come_first(client) -> None:
+    """Errors only the full decode finds (in the RGB thread) beat the depth thread's errors."""
+    img = (np.random.default_rng(0).random((48, 64, 3)) * 255).astype(np.uint8)
+    grey_jpeg = cv2.imencode(".jpg", img[:, :, 0])[1].tobytes()
+    assert_error(post(client, rgb=grey_jpeg, depth=b"junk"), 422, "rgb_wrong_channels")
+    corrupt = bytearray(png_bytes(img))
+    at = corrupt.index(b"IDAT") + 40
+    corrupt[at : at + 30] = bytes(30)  # the IDAT CRC no longer matches; header and IEND intact
+    other_aspect = png_bytes(np.full((40, 40), 800, np.uint16))
+    assert_error(post(client, rgb=bytes(corrupt), depth=other_aspect), 400, "rgb_corrupt")

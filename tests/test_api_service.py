@@ -63,6 +63,13 @@ def test_latency_slo_is_a_bucket_edge(make_client) -> None:
     assert 'mmrnet_request_duration_seconds_bucket{endpoint="/healthz",le="0.333"}' in text
 
 
+def test_opencv_threads_are_set_from_the_settings(make_client) -> None:
+    import cv2
+
+    make_client(opencv_threads=3)  # process-wide; the lifespan restores it at shutdown
+    assert cv2.getNumThreads() == 3
+
+
 def test_api_key(make_client, scene_files) -> None:
     c = make_client(api_key="s3cret")
     for path in ("/v1/model", "/metrics", "/v1/requests", "/dashboard"):

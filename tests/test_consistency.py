@@ -147,3 +147,28 @@ def test_crop_rle_equals_full_frame_rle() -> None:
     expect[5:8, 7:11] = edge
     np.testing.assert_array_equal(decode_rle([rle])[0], expect)
     assert crop_to_rle(np.zeros((0, 0), bool), 0, 0, 4, 4)["size"] == [4, 4]
+
+
+def test_crop_rle_is_pycocotools_own_encoding_of_the_full_frame() -> None:
+    """Byte for byte, including crops of full height (runs crossing columns) and at edges."""
+    from pycocotools import mask as mask_utils
+
+    from service.api.rle import crop_to_rle
+
+    rng = np.random.default_rng(2)
+    h, w = 12, 9
+    for top, left, ch, cw in [
+        (0, 0, 12, 9),
+        (0, 3, 12, 2),
+        (4, 0, 8, 9),
+        (2, 5, 3, 4),
+        (11, 8, 1, 1),
+    ]:
+        for density in (0.0, 0.3, 0.9, 1.0):
+            crop = rng.random((ch, cw)) < density
+            full = np.zeros((h, w), bool)
+            full[top : top + ch, left : left + cw] = crop
+            expect = mask_utils.encode(np.asfortranarray(full.astype(np.uint8)))
+            got = crop_to_rle(crop, top, left, h, w)
+            assert got["counts"] == expect["counts"].decode("ascii"), (top, left, ch, cw, density)
+            assert got["size"] == [h, w]

@@ -116,6 +116,24 @@ def test_passes_sharing_one_extraction_equal_separate_runs(variant: str) -> None
                 assert torch.allclose(passes[name][key], separate[0][key], atol=1e-5), key
 
 
+def test_group_norm_from_channel_means_equals_torchs_group_norm() -> None:
+    from model_export.model.norm import group_norm_from_channel_means
+
+    g = torch.Generator().manual_seed(0)
+    x = torch.randn(3, 16, 12, 20, generator=g) * 4 + 2
+    x[1, :4] = 7.0  # a constant group: its variance must not round below zero
+    weight, bias = torch.randn(16, generator=g), torch.randn(16, generator=g)
+    ours = group_norm_from_channel_means(x, 8, weight, bias, 1e-5)
+    reference = torch.nn.functional.group_norm(x, 8, weight, bias, 1e-5)
+    assert torch.allclose(ours, reference, atol=1e-4)
+    assert torch.allclose(ours[1, :4], bias[:4].reshape(4, 1, 1).expand(4, 12, 20), atol=1e-4)
+    # Far from zero mean (mean / std ~ 25) the E[x^2] - E[x]^2 variance loses precision.
+    shifted = x * 0.1 + 10
+    ours = group_norm_from_channel_means(shifted, 8, weight, bias, 1e-5)
+    reference = torch.nn.functional.group_norm(shifted, 8, weight, bias, 1e-5)
+    assert torch.allclose(ours, reference, atol=2e-3)
+
+
 def test_gather_merged_roi_align_equals_torchvisions_multiscale_roi_align() -> None:
     from torchvision.ops import MultiScaleRoIAlign
 

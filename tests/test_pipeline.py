@@ -71,6 +71,12 @@ def test_export_writes_card_and_metadata(trained: dict[str, Path]) -> None:
     assert (meta["input_height"], meta["input_width"]) == ("96", "128")
 
 
+def test_export_writes_groupnorm_as_per_channel_means(trained: dict[str, Path]) -> None:
+    onnx = pytest.importorskip("onnx")
+    ops = {node.op_type for node in onnx.load(trained["onnx"]).graph.node}
+    assert "GlobalAveragePool" in ops and "InstanceNormalization" not in ops
+
+
 @pytest.mark.parametrize("condition", list(CONDITION_PRESENCE))
 def test_onnx_matches_eager_torch_on_generated_scenes(
     trained: dict[str, Path], condition: str
@@ -93,8 +99,9 @@ def test_onnx_matches_eager_torch_on_generated_scenes(
             x, y = det.scores > MARGIN, other.scores > MARGIN
             assert x.sum() == y.sum()
             # A barely trained tiny model amplifies float32 differences (GroupNorm exports as
-            # InstanceNormalization) to ~5e-4 relative; the trained default model agrees to
-            # ~1e-6 in score, which `mmrnet export --verify` measures and records in its card.
+            # per-channel means, model_export/model/norm.py) to ~5e-4 relative; the trained
+            # default model's checkpoint, exported so, agrees to 3e-6 in score (`mmrnet export
+            # --verify`, which records it in the card).
             np.testing.assert_allclose(det.boxes[x], other.boxes[y], atol=0.1)
             np.testing.assert_allclose(det.scores[x], other.scores[y], atol=5e-3)
             np.testing.assert_allclose(det.masks[x], other.masks[y], atol=2e-2)

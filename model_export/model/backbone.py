@@ -8,12 +8,9 @@ import torch
 from torch import nn
 from torchvision.models import resnet
 
+from model_export.model.norm import group_norm
+
 FEATURE_NAMES = ("0", "1", "2")  # strides 4, 8, 16
-
-
-def group_norm(channels: int) -> nn.GroupNorm:
-    # GroupNorm instead of BatchNorm: trains from scratch at batch 2 (He et al., 2019).
-    return nn.GroupNorm(min(32, channels // 2), channels)
 
 
 class ResNetTrunk(nn.Module):

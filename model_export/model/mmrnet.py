@@ -22,9 +22,10 @@ from torchvision.models.detection.rpn import RegionProposalNetwork, RPNHead
 from torchvision.ops import FeaturePyramidNetwork
 from torchvision.ops.feature_pyramid_network import LastLevelMaxPool
 
-from model_export.model.backbone import FEATURE_NAMES, ResNetTrunk, group_norm
+from model_export.model.backbone import FEATURE_NAMES, ResNetTrunk
 from model_export.model.config import MODALITIES, ModelConfig
 from model_export.model.fusion import ConcatFusion, SingleModality, SoftGateFusion
+from model_export.model.norm import group_norm
 from model_export.model.roi_pool import GatherMergedRoIAlign
 
 Features = OrderedDict[str, torch.Tensor]

@@ -112,8 +112,8 @@ def _check_complete_png(data: bytes, part: str) -> None:
         raise BadInputError(f"{part}: PNG is truncated (no IEND chunk)", code=f"{part}_corrupt")
 
 
-def decode_rgb(data: bytes, max_pixels: int) -> np.ndarray:
-    """PNG/JPEG bytes -> uint8 [H, W, 3] RGB."""
+def rgb_size(data: bytes, max_pixels: int) -> tuple[int, int]:
+    """(width, height) of an RGB upload from its header, after the format and size checks."""
     fmt = sniff(data)
     if fmt == "png":
         width, height, bit_depth, colour = _png_header(data, "rgb")
@@ -139,7 +139,19 @@ def decode_rgb(data: bytes, max_pixels: int) -> np.ndarray:
             "rgb: not a PNG or JPEG image" + (f" (got {fmt})" if fmt else ""),
             code="rgb_unsupported_format",
         )
+    return width, height
+
+
+def decode_rgb(data: bytes, size: tuple[int, int]) -> np.ndarray:
+    """PNG/JPEG bytes whose header ``rgb_size`` checked and read as ``size`` (width, height)
+    -> uint8 [H, W, 3] RGB."""
     img = _imdecode(data, "rgb")
+    if img.shape[:2] != (size[1], size[0]):
+        raise BadInputError(
+            f"rgb: header says {size[0]}x{size[1]} but the image decodes to "
+            f"{img.shape[1]}x{img.shape[0]}",
+            code="rgb_corrupt",
+        )
     if img.dtype != np.uint8:
         raise UnprocessableInputError(
             f"rgb: decoded to {img.dtype}; 8-bit RGB is required", code="rgb_wrong_bit_depth"
@@ -253,19 +265,17 @@ def _load_npy(data: bytes, max_pixels: int) -> np.ndarray:
         ) from exc
 
 
-def match_sizes(
-    rgb: np.ndarray | None, depth: np.ndarray | None, tolerance: float
-) -> tuple[np.ndarray | None, np.ndarray | None]:
-    """Register depth to the RGB frame: equal sizes pass; the same aspect ratio (within
-    ``tolerance``) resizes depth to the RGB size (nearest neighbour, so invalid pixels stay
-    invalid and no depth is blended across object edges); anything else is a 422."""
-    if rgb is None or depth is None or rgb.shape[:2] == depth.shape:
-        return rgb, depth
-    (hr, wr), (hd, wd) = rgb.shape[:2], depth.shape
+def register_depth(depth: np.ndarray, frame: tuple[int, int], tolerance: float) -> np.ndarray:
+    """Register depth to the RGB ``frame`` (width, height): equal sizes pass; the same aspect
+    ratio (within ``tolerance``) resizes depth to the frame (nearest neighbour, so invalid
+    pixels stay invalid and no depth is blended across object edges); anything else is a 422."""
+    (wr, hr), (hd, wd) = frame, depth.shape
+    if (hd, wd) == (hr, wr):
+        return depth
     if abs(hr * wd - hd * wr) > tolerance * hr * wd:
         raise UnprocessableInputError(
             f"rgb is {wr}x{hr} but depth is {wd}x{hd}: different aspect ratios cannot be "
             "registered; upload depth at the RGB size or the same aspect ratio",
             code="size_mismatch",
         )
-    return rgb, cv2.resize(depth, (wr, hr), interpolation=cv2.INTER_NEAREST)
+    return cv2.resize(depth, (wr, hr), interpolation=cv2.INTER_NEAREST)

@@ -14,6 +14,7 @@ import uuid
 from collections.abc import AsyncIterator
 from contextlib import asynccontextmanager
 
+import cv2
 from fastapi import Depends, FastAPI
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
@@ -61,6 +62,8 @@ def load_model(settings: Settings) -> OnnxModel:
 @asynccontextmanager
 async def lifespan(app: FastAPI) -> AsyncIterator[None]:
     state: AppState = app.state.mmrnet
+    opencv_threads = cv2.getNumThreads()  # process-wide: restored when the app stops
+    cv2.setNumThreads(state.settings.opencv_threads)
     try:
         state.model = await asyncio.to_thread(load_model, state.settings)
         info = state.model.info
@@ -75,6 +78,7 @@ async def lifespan(app: FastAPI) -> AsyncIterator[None]:
         state.ready = False
         # uvicorn has already drained in-flight requests; this joins the inference threads.
         await asyncio.to_thread(state.limiter.shutdown)
+        cv2.setNumThreads(opencv_threads)
 
 
 class ObservabilityMiddleware:

@@ -17,7 +17,7 @@ from typing import Literal, TypeVar
 import cv2
 import numpy as np
 
-from service.api.decode import decode_depth, decode_rgb, match_sizes
+from service.api.decode import decode_depth, decode_rgb, register_depth, rgb_size
 from service.api.errors import UnprocessableInputError
 from service.api.rle import masks_to_rles
 from service.inference.session import ModelInfo, ModelOutput, OnnxModel, PassOutput
@@ -125,6 +125,12 @@ class StageTimer:
         finally:
             self.times[stage] = self.times.get(stage, 0.0) + time.perf_counter() - t0
 
+    def add_slowest(self, *timers: StageTimer) -> None:
+        """Add the stages that ran side by side in ``timers``, each at its slowest time."""
+        for stage in dict.fromkeys(k for timer in timers for k in timer.times):
+            slowest = max(timer.times.get(stage, 0.0) for timer in timers)
+            self.times[stage] = self.times.get(stage, 0.0) + slowest
+
 
 def health_thresholds(s: Settings) -> HealthThresholds:
     return HealthThresholds(
@@ -156,16 +162,18 @@ def _depth_background(depth_m: np.ndarray) -> np.ndarray:
     return np.repeat(out[:, :, None], 3, axis=2)
 
 
-# A request's rgb and depth are decoded and preprocessed side by side: OpenCV's decoders,
-# resizes and the depth inpainting release the GIL, so the two overlap on two cores. One
-# thread per request running at once is all it needs (the limiter bounds those).
+# A request's RGB and depth are each decoded, checked and preprocessed in their own thread,
+# side by side: OpenCV's decoders, resizes and the depth inpainting release the GIL, so the
+# two chains overlap on two cores. One pool thread per request running at once is all it
+# needs (the limiter bounds those).
 _RGB_POOL = ThreadPoolExecutor(max_workers=8, thread_name_prefix="mmrnet-rgb")
 
 
 def side_by_side(rgb_fn: Callable[[], R], depth_fn: Callable[[], D]) -> tuple[R, D]:
     """(rgb_fn(), depth_fn()): the RGB one on the pool, the depth one on this thread.
 
-    An RGB error is raised before a depth error, as if they had run one after the other.
+    An RGB error is raised before a depth error, as if they had run one after the other
+    (the depth chain still runs to its end first: a few ms, on an error path only).
     """
     rgb_job = _RGB_POOL.submit(rgb_fn)
     try:
@@ -176,35 +184,73 @@ def side_by_side(rgb_fn: Callable[[], R], depth_fn: Callable[[], D]) -> tuple[R,
     return rgb_job.result(), depth_out
 
 
-def _prepare_rgb(
-    rgb: np.ndarray | None, health: Health, width: int, height: int
-) -> tuple[np.ndarray | None, np.ndarray | None]:
-    """(RGB at model size for the overlay, model input or None when absent or failed)."""
-    if rgb is None:
-        return None, None
-    small = _resize(rgb, width, height)
-    return small, normalize_rgb(small) if health.ok else None
+@dataclass
+class ModalityInput:
+    """One modality after decode, sensor health and preprocessing."""
+
+    health: Health
+    size: tuple[int, int] | None = None  # (width, height) uploaded (depth: registered to RGB)
+    at_model_size: np.ndarray | None = None  # the decoded image resized to the model input
+    model_input: np.ndarray | None = None  # None when missing or failed
+    timer: StageTimer = field(default_factory=StageTimer)
 
 
-def _prepare_depth(
-    depth: np.ndarray | None,
-    health: Health,
+def rgb_input(
+    data: bytes | None, frame: tuple[int, int] | None, settings: Settings, width: int, height: int
+) -> ModalityInput:
+    """RGB upload with header size ``frame`` -> checked frame and model input at ``width`` x
+    ``height``."""
+    if data is None or frame is None:
+        return ModalityInput(Health.missing("rgb"))
+    t = StageTimer()
+    with t("decode"):
+        rgb = decode_rgb(data, frame)
+    with t("health"):
+        health = check_rgb(rgb, health_thresholds(settings))
+    with t("preprocess"):
+        small = _resize(rgb, width, height)
+        model_input = normalize_rgb(small) if health.ok else None
+    return ModalityInput(health, frame, small, model_input, t)
+
+
+def depth_input(
+    data: bytes | None,
+    frame: tuple[int, int] | None,
+    settings: Settings,
+    params: SegmentParams,
     width: int,
     height: int,
-    depth_range: DepthRange,
-    settings: Settings,
-) -> tuple[np.ndarray | None, np.ndarray | None, Health]:
-    """(depth at model size, model input or None, health updated if it cannot be normalised)."""
-    if depth is None:
-        return None, None, health
-    small = _resize(depth, width, height, nearest=True)
-    if not health.ok:
-        return small, None, health
-    try:
-        normalized = preprocess_depth(small, depth_range, settings.depth_max_invalid_fraction)
-    except DepthUnusableError as exc:
-        return small, None, Health("depth", "failed", "depth_unusable", str(exc))
-    return small, normalized.normalized, health
+) -> ModalityInput:
+    """Depth upload -> checked map and model input at ``width`` x ``height``, registered first
+    to the RGB ``frame`` (width, height) when there is one."""
+    if data is None:
+        return ModalityInput(Health.missing("depth"))
+    depth_range = DepthRange(settings.depth_min_m, settings.depth_max_m)
+    t = StageTimer()
+    with t("decode"):
+        depth = decode_depth(
+            data,
+            settings.max_pixels,
+            params.depth_scale,
+            settings.depth_png_scale_m,
+            settings.depth_nonfinite_as_invalid,
+        )
+        if frame is not None:
+            depth = register_depth(depth, frame, settings.aspect_tolerance)
+    with t("health"):
+        health = check_depth(depth, depth_range, health_thresholds(settings))
+    with t("preprocess"):
+        small = _resize(depth, width, height, nearest=True)
+        model_input = None
+        if health.ok:
+            try:
+                model_input = preprocess_depth(
+                    small, depth_range, settings.depth_max_invalid_fraction
+                ).normalized
+            except DepthUnusableError as exc:
+                health = Health("depth", "failed", "depth_unusable", str(exc))
+    size = (depth.shape[1], depth.shape[0])
+    return ModalityInput(health, size, small, model_input, t)
 
 
 def to_upload(
@@ -258,47 +304,26 @@ def run_segment(
     t = StageTimer()
     info = model.info
     h_in, w_in = info.input_height, info.input_width
-    depth_range = DepthRange(settings.depth_min_m, settings.depth_max_m)
 
+    # The RGB header gives the frame depth is registered to, before either is decoded.
     with t("decode"):
-        rgb, depth = side_by_side(
-            lambda: decode_rgb(rgb_bytes, settings.max_pixels) if rgb_bytes is not None else None,
-            lambda: (
-                decode_depth(
-                    depth_bytes,
-                    settings.max_pixels,
-                    params.depth_scale,
-                    settings.depth_png_scale_m,
-                    settings.depth_nonfinite_as_invalid,
-                )
-                if depth_bytes is not None
-                else None
-            ),
-        )
-        rgb, depth = match_sizes(rgb, depth, settings.aspect_tolerance)
-    ref = rgb if rgb is not None else depth
-    assert ref is not None  # the form parser refuses a request with neither part
-    height, width = ref.shape[:2]
-
-    with t("health"):
-        thresholds = health_thresholds(settings)
-        health = {
-            "rgb": check_rgb(rgb, thresholds) if rgb is not None else Health.missing("rgb"),
-            "depth": (
-                check_depth(depth, depth_range, thresholds)
-                if depth is not None
-                else Health.missing("depth")
-            ),
-        }
-
+        frame = rgb_size(rgb_bytes, settings.max_pixels) if rgb_bytes is not None else None
+    rgb, depth = side_by_side(
+        lambda: rgb_input(rgb_bytes, frame, settings, w_in, h_in),
+        lambda: depth_input(depth_bytes, frame, settings, params, w_in, h_in),
+    )
+    t.add_slowest(rgb.timer, depth.timer)
+    size = rgb.size if rgb.size is not None else depth.size
+    assert size is not None  # the form parser refuses a request with neither part
+    width, height = size
+    health = {"rgb": rgb.health, "depth": depth.health}
+    rgb_in, depth_in = rgb.model_input, depth.model_input
     with t("preprocess"):
-        (rgb_small, rgb_in), (depth_small, depth_in, health["depth"]) = side_by_side(
-            lambda: _prepare_rgb(rgb, health["rgb"], w_in, h_in),
-            lambda: _prepare_depth(depth, health["depth"], w_in, h_in, depth_range, settings),
-        )
-        background = (
-            rgb_small if rgb_small is not None else _depth_background(depth_small)  # type: ignore[arg-type]
-        )
+        if rgb.at_model_size is not None:
+            background = rgb.at_model_size
+        else:
+            assert depth.at_model_size is not None
+            background = _depth_background(depth.at_model_size)
 
     if rgb_in is None and depth_in is None:
         reasons = "; ".join(

@@ -2,18 +2,16 @@
 
 Pasting every mask into a full [N, H, W] stack and RLE-encoding that costs ~25 ms for 50
 objects at 480x640 (mostly copying zeros). Here each mask is pasted (with the shared
-``paste_masks``) only into its box's pixel window and the run lengths are computed from that
+``paste_mask``) only into its box's pixel window and the run lengths are computed from that
 crop: the rest of the image is zeros, so the runs outside the window are known.
 """
 
 from __future__ import annotations
 
-import math
-
 import numpy as np
 from pycocotools import mask as mask_utils
 
-from service.perception.masks import paste_masks
+from service.perception.masks import paste_mask, paste_window
 
 
 def crop_to_rle(crop: np.ndarray, top: int, left: int, height: int, width: int) -> dict:
@@ -50,17 +48,10 @@ def masks_to_rles(
     scale: tuple[float, float],
 ) -> tuple[list[dict], np.ndarray]:
     """Box-frame mask probabilities (boxes in model pixels) -> RLEs at HxW and mask areas."""
-    sy, sx = scale
     rles, areas = [], np.zeros(len(boxes), np.int64)
     for i, (box, prob) in enumerate(zip(boxes, masks, strict=True)):
-        # The same pixel window paste_masks fills for this box.
-        x0, y0 = math.floor(box[0] * sx), math.floor(box[1] * sy)
-        left, top = min(max(x0, 0), width), min(max(y0, 0), height)
-        right = min(max(math.ceil(box[2] * sx), left), width)
-        bottom = min(max(math.ceil(box[3] * sy), top), height)
-        shift = np.array([left / sx, top / sy, left / sx, top / sy], np.float64)
-        local = (box.astype(np.float64) - shift)[None]
-        crop = paste_masks(local, prob[None], bottom - top, right - left, scale=scale)[0]
+        window = paste_window(box, height, width, scale)
+        crop = paste_mask(box, prob, window, scale=scale)
         areas[i] = int(crop.sum())
-        rles.append(crop_to_rle(crop, top, left, height, width))
+        rles.append(crop_to_rle(crop, window[1], window[0], height, width))
     return rles, areas

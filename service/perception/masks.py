@@ -2,9 +2,58 @@
 
 from __future__ import annotations
 
+import math
+
 import cv2
 import numpy as np
 from pycocotools import mask as mask_utils
+
+
+def paste_window(
+    box: np.ndarray, height: int, width: int, scale: tuple[float, float] = (1.0, 1.0)
+) -> tuple[int, int, int, int]:
+    """(x0, y0, x1, y1): the pixels of a height x width image a box's mask is pasted into
+    (the scaled box, rounded outwards, clipped to the image; may be empty)."""
+    sy, sx = scale
+    x0 = min(max(math.floor(box[0] * sx), 0), width)
+    y0 = min(max(math.floor(box[1] * sy), 0), height)
+    x1 = min(max(math.ceil(box[2] * sx), x0), width)
+    y1 = min(max(math.ceil(box[3] * sy), y0), height)
+    return x0, y0, x1, y1
+
+
+def paste_mask(
+    box: np.ndarray,
+    prob: np.ndarray,
+    window: tuple[int, int, int, int],
+    threshold: float = 0.5,
+    scale: tuple[float, float] = (1.0, 1.0),
+) -> np.ndarray:
+    """One [M, M] box-frame mask probability -> bool mask over ``window`` (``paste_window``)."""
+    ix0, iy0, ix1, iy1 = window
+    if ix1 <= ix0 or iy1 <= iy0:
+        return np.zeros((max(iy1 - iy0, 0), max(ix1 - ix0, 0)), dtype=bool)
+    sy, sx = scale
+    x0, y0, x1, y1 = box[0] * sx, box[1] * sy, box[2] * sx, box[3] * sy
+    bw, bh = max(x1 - x0, 1e-3), max(y1 - y0, 1e-3)
+    m = prob.shape[0]
+    # Affine map from the box-frame grid to image pixels (pixel centres), as RoIAlign samples.
+    affine = np.array(
+        [
+            [bw / m, 0, x0 - ix0 + bw / (2 * m) - 0.5],
+            [0, bh / m, y0 - iy0 + bh / (2 * m) - 0.5],
+        ],
+        dtype=np.float32,
+    )
+    warped = cv2.warpAffine(
+        prob.astype(np.float32, copy=False),
+        affine,
+        (ix1 - ix0, iy1 - iy0),
+        flags=cv2.INTER_LINEAR,
+        borderMode=cv2.BORDER_CONSTANT,
+        borderValue=0.0,
+    )
+    return warped > threshold
 
 
 def paste_masks(
@@ -22,32 +71,10 @@ def paste_masks(
     the resolution the caller needs.
     """
     out = np.zeros((len(boxes), height, width), dtype=bool)
-    sy, sx = scale
     for i, (box, prob) in enumerate(zip(boxes, masks, strict=True)):
-        x0, y0, x1, y1 = box[0] * sx, box[1] * sy, box[2] * sx, box[3] * sy
-        ix0, iy0 = max(int(np.floor(x0)), 0), max(int(np.floor(y0)), 0)
-        ix1, iy1 = min(int(np.ceil(x1)), width), min(int(np.ceil(y1)), height)
-        if ix1 <= ix0 or iy1 <= iy0:
-            continue
-        bw, bh = max(x1 - x0, 1e-3), max(y1 - y0, 1e-3)
-        m = prob.shape[0]
-        # Affine map from the box-frame grid to image pixels (pixel centres), as RoIAlign samples.
-        affine = np.array(
-            [
-                [bw / m, 0, x0 - ix0 + bw / (2 * m) - 0.5],
-                [0, bh / m, y0 - iy0 + bh / (2 * m) - 0.5],
-            ],
-            dtype=np.float32,
-        )
-        warped = cv2.warpAffine(
-            prob.astype(np.float32),
-            affine,
-            (ix1 - ix0, iy1 - iy0),
-            flags=cv2.INTER_LINEAR,
-            borderMode=cv2.BORDER_CONSTANT,
-            borderValue=0.0,
-        )
-        out[i, iy0:iy1, ix0:ix1] = warped > threshold
+        window = paste_window(box, height, width, scale)
+        x0, y0, x1, y1 = window
+        out[i, y0:y1, x0:x1] = paste_mask(box, prob, window, threshold, scale)
     return out
 
 

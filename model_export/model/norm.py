@@ -1,0 +1,51 @@
+"""GroupNorm whose ONNX form stays in onnxruntime's fast convolution layout."""
+
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+
+class GroupNorm(nn.GroupNorm):
+    """``nn.GroupNorm`` (same parameters, same eager kernel) with an ONNX-friendly export.
+
+    torch exports GroupNorm as Reshape -> InstanceNormalization -> Reshape, which
+    onnxruntime cannot run in the blocked (NCHWc) layout of its convolutions: every norm
+    costs two layout reorders. Exported, the group statistics are instead built from
+    per-channel means (GlobalAveragePool, which runs blocked) of ``x`` and ``x * x``
+    (``bench/bench_model.py`` times both forms). ``is_in_onnx_export`` holds under the
+    TorchScript exporter that ``model_export/export.py`` uses.
+    """
+
+    def __init__(self, num_groups: int, num_channels: int, eps: float = 1e-5) -> None:
+        super().__init__(num_groups, num_channels, eps, affine=True)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        if not torch.onnx.is_in_onnx_export():
+            return super().forward(x)
+        return group_norm_from_channel_means(x, self.num_groups, self.weight, self.bias, self.eps)
+
+
+def group_norm_from_channel_means(
+    x: torch.Tensor, groups: int, weight: torch.Tensor, bias: torch.Tensor, eps: float
+) -> torch.Tensor:
+    """GroupNorm of ``x`` [N, C, H, W] as one per-channel scale and shift.
+
+    The variance is E[x^2] - E[x]^2: in float32 its relative error grows as (mean / std)^2
+    (~1e-3 at mean / std = 100, far beyond the trained model's features).
+    """
+    channels = weight.shape[0]
+    mean_c = F.adaptive_avg_pool2d(x, 1).reshape(-1, groups, channels // groups)
+    mean_sq_c = F.adaptive_avg_pool2d(x * x, 1).reshape(-1, groups, channels // groups)
+    mean = mean_c.mean(dim=2, keepdim=True)
+    # E[x^2] - E[x]^2 can round below zero for a constant group.
+    var = (mean_sq_c.mean(dim=2, keepdim=True) - mean * mean).clamp_min(0)
+    scale = torch.rsqrt(var + eps) * weight.reshape(1, groups, -1)
+    shift = bias.reshape(1, groups, -1) - mean * scale
+    return x * scale.reshape(-1, channels, 1, 1) + shift.reshape(-1, channels, 1, 1)
+
+
+def group_norm(channels: int) -> GroupNorm:
+    # GroupNorm instead of BatchNorm: trains from scratch at batch 2 (He et al., 2019).
+    return GroupNorm(min(32, channels // 2), channels)
