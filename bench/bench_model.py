@@ -6,7 +6,7 @@ For one checkpoint, at its input size, on real scenes:
 - MC-scored call: fused + RGB-only + depth-only passes sharing backbones, one ONNX call
   (goal <= 1.8x fused-only)
 - three independent full passes (the naive way to get the same three outputs, ~3x)
-- eager torch fused-only pass vs onnxruntime (goal: onnxruntime >= 1.5x faster)
+- eager torch vs onnxruntime, fused-only and MC-scored (goal: onnxruntime >= 1.5x faster)
 - both exports again with GroupNorm in torch's own ONNX form, against ours (model/norm.py)
 
 Timings are interleaved round-robin so that background load hits every variant alike.
@@ -75,6 +75,7 @@ def main() -> None:
         with mock.patch.object(GroupNorm, "forward", torch.nn.GroupNorm.forward):
             fused_torch_gn, mc_torch_gn = export_both(model, Path(tmp) / "torch_gn", args.threads)
         eager = TorchPredictor(model, passes=("fused",))
+        eager_mc = TorchPredictor(model)
         sample = BinPickingDataset(args.data, (c.input_height, c.input_width))[0]
         x = (sample.rgb, sample.depth)
 
@@ -83,6 +84,7 @@ def main() -> None:
             "MC-scored: 3 passes, shared backbones": lambda: mc(*x, BOTH),
             "3 independent full passes": lambda: [fused(*x, p) for p in PRESENCES],
             "fused-only (eager torch)": lambda: eager(*x, BOTH),
+            "MC-scored (eager torch)": lambda: eager_mc(*x, BOTH),
             "fused-only, torch's GroupNorm export": lambda: fused_torch_gn(*x, BOTH),
             "MC-scored, torch's GroupNorm export": lambda: mc_torch_gn(*x, BOTH),
         }
@@ -118,8 +120,10 @@ def main() -> None:
     mc_ratio = med[mc_name] / base
     print(f"MC-scored / fused-only: {mc_ratio:.2f}x (goal <= 1.8x)")
     print(f"3 independent passes / fused-only: {med['3 independent full passes'] / base:.2f}x")
+    eager_mc = med["MC-scored (eager torch)"] / med[mc_name]
     print(
-        f"eager torch / onnxruntime: {med['fused-only (eager torch)'] / base:.2f}x (goal >= 1.5x)"
+        f"eager torch / onnxruntime: fused-only {med['fused-only (eager torch)'] / base:.2f}x, "
+        f"MC-scored {eager_mc:.2f}x (goal >= 1.5x)"
     )
     torch_gn = med["fused-only, torch's GroupNorm export"] / base
     torch_gn_mc = med["MC-scored, torch's GroupNorm export"] / med[mc_name]

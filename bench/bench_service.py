@@ -1,10 +1,12 @@
 """Service benchmarks, measured side by side in one run on this machine.
 
 1. Service overhead (decode, health, preprocess, mask paste + RLE, MC, JSON) as a share of
-   model time, for a 480x640 upload with PNG and with JPEG RGB (goal <= 10%).
+   model time, for a 480x640 upload with PNG and with JPEG RGB (goal <= 10%), and each
+   modality's input chain (decode, health, preprocess) timed alone.
 2. MC computation (box + mask, two modalities) at 50 fused objects.
 3. Requests/s at saturation through real HTTP (uvicorn, one worker) vs the raw model's rate,
-   with one 2-thread pipeline and with two 1-thread pipelines.
+   with one 2-thread pipeline and with two 1-thread pipelines; and what one HTTP round trip
+   adds to the pipeline's own time.
 
     .venv/bin/python bench/bench_service.py [--model models/mmrnet_default.onnx] [--seconds 15]
 """
@@ -18,6 +20,8 @@ import subprocess
 import sys
 import threading
 import time
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 
 import cv2
@@ -26,8 +30,14 @@ import numpy as np
 REPO = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(REPO))
 
+from service.api.decode import rgb_size  # noqa: E402
 from service.api.handler import segment_view  # noqa: E402
-from service.api.pipeline import SegmentParams, run_segment  # noqa: E402
+from service.api.pipeline import (  # noqa: E402
+    SegmentParams,
+    depth_input,
+    rgb_input,
+    run_segment,
+)
 from service.api.rle import masks_to_rles  # noqa: E402
 from service.api.schemas import SegmentResponse  # noqa: E402
 from service.inference.session import OnnxModel  # noqa: E402
@@ -66,6 +76,31 @@ def bench_overhead(model: OnnxModel, settings: Settings, reps: int) -> dict[str,
         med["overhead"] = statistics.median(r["total"] - r["inference"] for r in runs)
         out[fmt] = {**med, "n_objects": runs[0]["n_objects"]}
     return out
+
+
+def bench_input_chains(settings: Settings, model: OnnxModel, reps: int) -> dict[str, dict]:
+    """Stage medians (s) of each modality's input chain alone, one after the other: what the
+    side-by-side input stage of a 480x640 request is made of."""
+    h, w = model.info.input_height, model.info.input_width
+    params = SegmentParams(model.info.score_threshold, 0.5, 0.5, None, False)
+    png_rgb, depth = load_scene(480, 640, ".png")
+    jpeg_rgb, _ = load_scene(480, 640, ".jpg")
+    frame = rgb_size(png_rgb, settings.max_pixels)
+    chains = {
+        "RGB PNG": lambda: rgb_input(png_rgb, frame, settings, w, h).timer.times,
+        "RGB JPEG": lambda: rgb_input(jpeg_rgb, frame, settings, w, h).timer.times,
+        "depth PNG": lambda: depth_input(depth, frame, settings, params, w, h).timer.times,
+    }
+    runs: dict[str, list[dict[str, float]]] = {name: [] for name in chains}
+    for i in range(reps + 1):
+        for name, chain in chains.items():
+            times = chain()
+            if i:  # the first round warms caches
+                runs[name].append({**times, "total": sum(times.values())})
+    return {
+        name: {k: statistics.median(r[k] for r in rows) for k in rows[0]}
+        for name, rows in runs.items()
+    }
 
 
 def _timed_request(
@@ -121,11 +156,9 @@ def raw_model_rate(model: OnnxModel, seconds: float) -> float:
     return n / (time.perf_counter() - t0)
 
 
-def http_rate(
-    model_path: Path, seconds: float, clients: int, threads: int, concurrency: int
-) -> tuple[float, dict]:
-    """Requests/s of POST /v1/segment (480x640) at saturation, through uvicorn on localhost,
-    with ``concurrency`` pipelines of ``threads`` onnxruntime threads each."""
+@contextmanager
+def serving(model_path: Path, threads: int, concurrency: int, queue: int) -> Iterator[str]:
+    """A real service (``mmrnet serve``, uvicorn, one worker) on localhost; yields its URL."""
     import httpx
 
     port = 18765
@@ -136,7 +169,7 @@ def http_rate(
         "MMRNET_HOST": "127.0.0.1",
         "MMRNET_INTRA_OP_THREADS": str(threads),
         "MMRNET_MAX_CONCURRENCY": str(concurrency),
-        "MMRNET_MAX_QUEUE": str(clients * 2),
+        "MMRNET_MAX_QUEUE": str(queue),
         "MMRNET_LOG_LEVEL": "warning",
     }
     proc = subprocess.Popen([sys.executable, "-m", "service.cli", "serve"], cwd=REPO, env=env)
@@ -152,30 +185,59 @@ def http_rate(
             time.sleep(0.5)
         else:
             raise RuntimeError("service did not become ready")
-        rgb, depth = load_scene(480, 640)
-        files = {"rgb": ("rgb.png", rgb), "depth": ("depth.png", depth)}
-        codes: dict[int, int] = {}
-        lock = threading.Lock()
-        stop = time.perf_counter() + seconds
-
-        def worker() -> None:
-            with httpx.Client(base_url=base, timeout=30) as c:
-                while time.perf_counter() < stop:
-                    code = c.post("/v1/segment", files=files).status_code
-                    with lock:
-                        codes[code] = codes.get(code, 0) + 1
-
-        t0 = time.perf_counter()
-        ts = [threading.Thread(target=worker) for _ in range(clients)]
-        for t in ts:
-            t.start()
-        for t in ts:
-            t.join()
-        elapsed = time.perf_counter() - t0
-        return codes.get(200, 0) / elapsed, codes
+        yield base
     finally:
         proc.terminate()
         proc.wait(timeout=30)
+
+
+def _segment_files() -> dict[str, tuple[str, bytes]]:
+    rgb, depth = load_scene(480, 640)
+    return {"rgb": ("rgb.png", rgb), "depth": ("depth.png", depth)}
+
+
+def http_round_trip(base: str, reps: int) -> tuple[float, float]:
+    """Median ms of one POST /v1/segment at a time (480x640): the client's wall time, and what
+    it adds to the pipeline's own ``timings_ms.total`` (HTTP, multipart, JSON, both sides)."""
+    import httpx
+
+    files = _segment_files()
+    walls, added = [], []
+    with httpx.Client(base_url=base, timeout=30) as c:
+        for i in range(reps + 1):
+            t0 = time.perf_counter()
+            r = c.post("/v1/segment", files=files)
+            wall = (time.perf_counter() - t0) * 1e3
+            r.raise_for_status()
+            if i:  # the first request warms the connection
+                walls.append(wall)
+                added.append(wall - r.json()["timings_ms"]["total"])
+    return statistics.median(walls), statistics.median(added)
+
+
+def http_rate(base: str, seconds: float, clients: int) -> tuple[float, dict]:
+    """Requests/s of POST /v1/segment (480x640) at saturation, ``clients`` at once."""
+    import httpx
+
+    files = _segment_files()
+    codes: dict[int, int] = {}
+    lock = threading.Lock()
+    stop = time.perf_counter() + seconds
+
+    def worker() -> None:
+        with httpx.Client(base_url=base, timeout=30) as c:
+            while time.perf_counter() < stop:
+                code = c.post("/v1/segment", files=files).status_code
+                with lock:
+                    codes[code] = codes.get(code, 0) + 1
+
+    t0 = time.perf_counter()
+    ts = [threading.Thread(target=worker) for _ in range(clients)]
+    for t in ts:
+        t.start()
+    for t in ts:
+        t.join()
+    return codes.get(200, 0) / (time.perf_counter() - t0), codes
 
 
 def main() -> int:
@@ -213,6 +275,14 @@ def main() -> int:
             f"{o['overhead'] / o['inference']:.1%} of model time (goal <= 10%)"
         )
 
+    chains = bench_input_chains(settings, model, args.reps)
+    print("    each input chain alone (ms):")
+    for name, c in chains.items():
+        print(
+            f"      {name:10s} decode {c['decode'] * 1e3:5.2f}  health {c['health'] * 1e3:5.2f}  "
+            f"preprocess {c['preprocess'] * 1e3:5.2f}  total {c['total'] * 1e3:5.2f}"
+        )
+
     enc, mc = bench_mc(50, args.reps)
     print(
         f"\n[2] 50 fused objects + 50 per modality at 480x640: mask paste + RLE of all three "
@@ -226,7 +296,14 @@ def main() -> int:
     # Latency-first (one pipeline using every thread) vs throughput-first (one pipeline per
     # core, single-threaded): MMRNET_MAX_CONCURRENCY x MMRNET_INTRA_OP_THREADS.
     for concurrency, threads in ((1, args.threads), (args.threads, 1)):
-        rps, codes = http_rate(args.model, args.seconds, args.clients, threads, concurrency)
+        with serving(args.model, threads, concurrency, args.clients * 2) as base:
+            if concurrency == 1:
+                wall, added = http_round_trip(base, args.reps)
+                print(
+                    f"    one request at a time: {wall:.1f} ms at the client, {added:.1f} ms "
+                    "more than the pipeline's timings_ms.total (HTTP, multipart, JSON)"
+                )
+            rps, codes = http_rate(base, args.seconds, args.clients)
         print(
             f"    HTTP, max_concurrency {concurrency} x {threads} intra-op threads: "
             f"{rps:6.2f} requests/s = {rps / raw:.2f} of the raw model rate (codes {codes})"
