@@ -92,6 +92,8 @@ def test_single_modality_is_degraded(client, scene_files, parts, mode, missing) 
     for o in body["objects"]:
         assert o["mc"] is None
         assert not o["pick_safe"] and o["reasons"] == ["degraded_mode"]
+    # The one uploaded modality's input chain is timed stage by stage.
+    assert all(body["timings_ms"][k] > 0 for k in ("decode", "health", "preprocess"))
 
 
 def test_degraded_score_policy(make_client, scene_files) -> None:
@@ -224,3 +226,15 @@ def test_overlay_png(client, scene, scene_files) -> None:
     assert r.headers["x-mmrnet-mode"] == "fused"
     img = cv2.imdecode(np.frombuffer(r.content, np.uint8), cv2.IMREAD_COLOR)
     assert img.shape == scene[0].shape
+
+
+def test_stage_timer_adds_side_by_side_stages_at_their_slowest() -> None:
+    from service.api.pipeline import StageTimer
+
+    main, rgb, depth = StageTimer(), StageTimer(), StageTimer()
+    main.times = {"decode": 0.001}  # the RGB header, read before the chains start
+    rgb.times = {"decode": 0.006, "health": 0.0002, "preprocess": 0.001}
+    depth.times = {"decode": 0.004, "health": 0.0003, "preprocess": 0.003}
+    main.add_slowest(rgb, depth)
+    assert main.times == pytest.approx({"decode": 0.007, "health": 0.0003, "preprocess": 0.003})
+    assert list(main.times) == ["decode", "health", "preprocess"]
