@@ -18,15 +18,13 @@ from typing import Any
 
 import numpy as np
 
+from service.inference.session import PASS_PRESENCE
+
 CONDITIONS = ("both", "rgb_off", "depth_off")
-CONDITION_PRESENCE = {
-    "both": np.array([1, 1], np.float32),
-    "rgb_off": np.array([0, 1], np.float32),
-    "depth_off": np.array([1, 0], np.float32),
-}
 # With both inputs present, the unimodal passes *are* the fused pass under the other
 # conditions (same graph, same presence), so one call yields all three conditions.
 CONDITION_PASS = {"both": "fused", "rgb_off": "depth", "depth_off": "rgb"}
+CONDITION_PRESENCE = {c: np.array(PASS_PRESENCE[CONDITION_PASS[c]], np.float32) for c in CONDITIONS}
 GOOD_IOU = 0.5  # a fused detection is "good" if its best mask IoU with ground truth is >= this
 
 

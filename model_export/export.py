@@ -14,7 +14,6 @@ from pathlib import Path
 from typing import Any
 
 OPSET = 17
-GATE_SCALE = "1"  # stride 8
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -89,14 +88,14 @@ def export_graph(model, passes: tuple[str, ...]):
         def forward(self, rgb: torch.Tensor, depth: torch.Tensor, presence: torch.Tensor):
             p = presence[None]
             features = self.model.extract(rgb, depth, p)
-            detections, weights = self.model.detect_passes(
+            detections, gate_map = self.model.detect_passes(
                 features, p, tuple(rgb.shape[-2:]), passes
             )
             outputs: list[torch.Tensor] = []
             for d in detections.values():
                 outputs += [d["boxes"], d["scores"], d["masks"][:, 0]]
-            if GATE_SCALE in weights:
-                outputs.append(weights[GATE_SCALE][0].mean(dim=1))
+            if gate_map is not None:
+                outputs.append(gate_map)
             return tuple(outputs)
 
     return ExportGraph().eval()

@@ -11,7 +11,6 @@ from pathlib import Path
 
 import numpy as np
 
-from model_export.export import GATE_SCALE
 from service.inference.session import PASSES, ModelOutput, OnnxModel, PassOutput
 
 
@@ -32,15 +31,14 @@ class TorchPredictor:
             depth_t = torch.from_numpy(depth)[None]
             pres = torch.from_numpy(presence.astype(np.float32))[None]
             features = self.model.extract(rgb_t, depth_t, pres)
-            detections, weights = self.model.detect_passes(
+            detections, gate_map = self.model.detect_passes(
                 features, pres, tuple(rgb.shape[-2:]), self.passes
             )
         out = {
             name: PassOutput(d["boxes"].numpy(), d["scores"].numpy(), d["masks"][:, 0].numpy())
             for name, d in detections.items()
         }
-        gates = weights[GATE_SCALE][0].mean(dim=1).numpy() if GATE_SCALE in weights else None
-        return ModelOutput(out, gates)
+        return ModelOutput(out, gate_map.numpy() if gate_map is not None else None)
 
 
 class OnnxPredictor:

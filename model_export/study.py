@@ -85,7 +85,7 @@ VARIANTS: dict[str, Variant] = {
             "default",
             "bundled service model (gated + dynamic ensemble, its own longer schedule)",
             "MSG Fusion + dynamic ensemble",
-            ("--variant", "gated"),
+            (),  # never trained by the study: its model card has the command
             "gated",
             True,
         ),
@@ -363,12 +363,11 @@ def train_missing(
     trained here (its model card records how it was)."""
     from service.cli import main as cli_main
 
-    metas = {k: read_meta(p) for k, p in checkpoints.items() if p is not None and k != BUNDLED}
+    comparison = {k: p for k, p in checkpoints.items() if k != BUNDLED}
+    metas = {k: read_meta(p) for k, p in comparison.items() if p is not None}
     reference = next((metas[k].get("settings") for k in SCHEDULE_REFERENCE if k in metas), None)
     commands = {}
-    for key, path in checkpoints.items():
-        if key == BUNDLED:
-            continue
+    for key, path in comparison.items():
         if path is not None and checkpoint_info(path, metas[key])["complete"]:
             continue
         if path is not None and path != args.runs / key / "last.pt":
@@ -1238,15 +1237,17 @@ def _dominant_modality_sentence(study: dict[str, Any]) -> list[str]:
     rgb, depth = _ap(study, "rgb", "test"), _ap(study, "depth", "test")
     if rgb is None or depth is None:
         return []
-    strong, weak = ("depth", "RGB") if depth > rgb else ("RGB", "depth")
-    cond = "depth_off" if strong == "depth" else "rgb_off"
-    kept = {key: _kept(study, key, cond) for key in ("concat", "gated_nodel", "gated")}
+    if depth > rgb:
+        (strong, strong_ap), (weak, weak_ap), cond = ("depth", depth), ("RGB", rgb), "depth_off"
+    else:
+        (strong, strong_ap), (weak, weak_ap), cond = ("RGB", rgb), ("depth", depth), "rgb_off"
+    kept = {key: _kept(study, key, cond) for key in TABLE_B}
     if any(v is None for v in kept.values()):
         return []
     return [
         "",
         f"In our data {strong} is the stronger single modality (test mask AP {strong}-only "
-        f"{max(rgb, depth):.1f} vs {weak}-only {min(rgb, depth):.1f}; the paper's RGB is), so "
+        f"{strong_ap:.1f} vs {weak}-only {weak_ap:.1f}; the paper's RGB is), so "
         f"the loss that hurts the fusions trained without dynamic ensemble is {strong} off: "
         f"they keep {kept['concat']:.0f}% (concat) and {kept['gated_nodel']:.0f}% (gated) of "
         f"their fused mask AP, against {kept['gated']:.0f}% with dynamic ensemble. That is the "

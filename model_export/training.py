@@ -21,9 +21,14 @@ from model_export.evaluate import CONDITIONS, evaluate_ap
 from model_export.model import ModelConfig, build_model
 from model_export.predict import TorchPredictor
 from model_export.train import Profile
+from service.inference.session import PASS_PRESENCE
 
-# The dynamic-ensemble conditions, as the presence of (rgb, depth).
-CONDITION_PRESENCE = {"both": (1.0, 1.0), "rgb_only": (1.0, 0.0), "depth_only": (0.0, 1.0)}
+# The dynamic-ensemble conditions: the presences of the fused and the two unimodal passes.
+CONDITION_PRESENCE = {
+    "both": PASS_PRESENCE["fused"],
+    "rgb_only": PASS_PRESENCE["rgb"],
+    "depth_only": PASS_PRESENCE["depth"],
+}
 
 
 @dataclass

@@ -30,16 +30,13 @@ class SoftGateFusion(nn.Module):
     the parameters stay one conv per modality, as in the paper.
     """
 
-    def __init__(self, channels: list[int], num_modalities: int = 2) -> None:
+    def __init__(self, channels: list[int]) -> None:
         super().__init__()
-        if num_modalities != 2:
-            raise ValueError("SoftGateFusion gates exactly two modalities (RGB, depth)")
         # gates[j][m]: 2*C_j -> C_j channels, the gate logits of modality m at scale j.
         self.gates = nn.ModuleList(
-            nn.ModuleList(nn.Conv2d(num_modalities * c, c, 1) for _ in range(num_modalities))
-            for c in channels
+            nn.ModuleList(nn.Conv2d(2 * c, c, 1) for _ in range(2)) for c in channels
         )
-        self.out_channels = [num_modalities * c for c in channels]
+        self.out_channels = [2 * c for c in channels]
 
     def forward(
         self,

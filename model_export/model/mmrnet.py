@@ -3,8 +3,8 @@
 The forward pass is split so that the three passes of an MC-scored request (fused,
 RGB-only, depth-only) share one computation of each backbone: ``extract`` runs the
 backbones, ``fuse`` applies a modality presence and fuses, ``heads`` runs the FPN, RPN
-and RoI heads on a batch. ``detect`` is one pass (training, evaluation of one condition);
-``detect_passes`` is the MC-scored call, the passes' heads run as one batch.
+and RoI heads on a batch. ``forward`` is one pass (training); ``detect_passes`` is the
+MC-scored call, the passes' heads run as one batch.
 """
 
 from __future__ import annotations
@@ -27,13 +27,13 @@ from model_export.model.config import MODALITIES, ModelConfig
 from model_export.model.fusion import ConcatFusion, SingleModality, SoftGateFusion
 from model_export.model.norm import group_norm
 from model_export.model.roi_pool import GatherMergedRoIAlign
+from service.inference.session import PASS_PRESENCE
 
 Features = OrderedDict[str, torch.Tensor]
 Detections = list[dict[str, torch.Tensor]]
 
 IN_CHANNELS = {"rgb": 3, "depth": 1}
-# The passes of an MC-scored call, as masks on the request's presence of (rgb, depth).
-PASS_PRESENCE = {"fused": (1.0, 1.0), "rgb": (1.0, 0.0), "depth": (0.0, 1.0)}
+GATE_SCALE = "1"  # stride 8: the scale whose gate weights leave the model (the gate map)
 
 
 class MMRNet(nn.Module):
@@ -46,7 +46,7 @@ class MMRNet(nn.Module):
         )
         trunk_channels = next(iter(self.backbones.values())).out_channels
         if c.variant == "gated":
-            self.fusion: nn.Module = SoftGateFusion(trunk_channels, len(MODALITIES))
+            self.fusion: nn.Module = SoftGateFusion(trunk_channels)
         elif c.variant == "concat":
             self.fusion = ConcatFusion(trunk_channels, len(MODALITIES))
         else:
@@ -139,44 +139,33 @@ class MMRNet(nn.Module):
         detections, roi_losses = self.roi_heads(pyramid, proposals, images.image_sizes, targets)
         return detections, {**rpn_losses, **roi_losses}
 
-    def detect(
-        self,
-        features: list[Features],
-        presence: torch.Tensor,
-        image_shape: tuple[int, int],
-        targets: list[dict[str, torch.Tensor]] | None = None,
-    ) -> tuple[Detections, dict[str, torch.Tensor], dict[str, torch.Tensor]]:
-        """Fusion -> heads for one modality presence: (detections, losses, gate weights)."""
-        fused, gate_weights = self.fuse(features, presence)
-        detections, losses = self.heads(fused, image_shape, targets)
-        return detections, losses, gate_weights
-
     def detect_passes(
         self,
         features: list[Features],
         presence: torch.Tensor,
         image_shape: tuple[int, int],
         passes: tuple[str, ...] = tuple(PASS_PRESENCE),
-    ) -> tuple[dict[str, dict[str, torch.Tensor]], dict[str, torch.Tensor]]:
+    ) -> tuple[dict[str, dict[str, torch.Tensor]], torch.Tensor | None]:
         """The passes of one image (``presence`` [1, 2]) from one extraction.
 
         Each pass fuses on its own presence (the request's, masked by ``PASS_PRESENCE``);
         the heads then run once on the passes stacked as a batch, which onnxruntime
         spreads over its threads far better than one small pass after another. Returns
-        (detections per pass, the fused pass's gate weights).
+        (detections per pass, the fused pass's gate map [2, h, w] at ``GATE_SCALE``, or
+        None without gates).
         """
-        fused_per_pass, gate_weights = [], {}
+        fused_per_pass, gate_map = [], None
         for name in passes:
             mask = presence.new_tensor(PASS_PRESENCE[name])
             fused, weights = self.fuse(features, presence * mask, unimodal=name != "fused")
             fused_per_pass.append(fused)
-            if name == "fused":
-                gate_weights = weights
+            if name == "fused" and GATE_SCALE in weights:
+                gate_map = weights[GATE_SCALE][0].mean(dim=1)
         batch = OrderedDict(
             (k, torch.cat([f[k] for f in fused_per_pass])) for k in fused_per_pass[0]
         )
         detections, _ = self.heads(batch, image_shape)
-        return dict(zip(passes, detections, strict=True)), gate_weights
+        return dict(zip(passes, detections, strict=True)), gate_map
 
     def forward(
         self,
@@ -185,9 +174,9 @@ class MMRNet(nn.Module):
         presence: torch.Tensor,
         targets: list[dict[str, torch.Tensor]] | None = None,
     ) -> tuple[Detections, dict[str, torch.Tensor]]:
-        features = self.extract(rgb, depth, presence)
-        detections, losses, _ = self.detect(features, presence, rgb.shape[-2:], targets)
-        return detections, losses
+        """One pass under ``presence`` [B, 2]: (detections, losses; losses when training)."""
+        fused, _ = self.fuse(self.extract(rgb, depth, presence), presence)
+        return self.heads(fused, rgb.shape[-2:], targets)
 
 
 def build_model(config: ModelConfig | None = None) -> MMRNet:

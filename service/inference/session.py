@@ -15,7 +15,9 @@ import numpy as np
 
 log = logging.getLogger("mmrnet.inference")
 
-PASSES = ("fused", "rgb", "depth")
+# The passes of an MC-scored call, as masks on the request's presence of (rgb, depth).
+PASS_PRESENCE = {"fused": (1.0, 1.0), "rgb": (1.0, 0.0), "depth": (0.0, 1.0)}
+PASSES = tuple(PASS_PRESENCE)
 INPUT_NAMES = ("rgb", "depth", "presence")
 OUTPUT_NAMES = tuple(f"{p}_{k}" for p in PASSES for k in ("boxes", "scores", "masks"))
 
