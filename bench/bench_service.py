@@ -14,13 +14,14 @@
 from __future__ import annotations
 
 import argparse
+import functools
 import os
 import statistics
 import subprocess
 import sys
 import threading
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from pathlib import Path
 
@@ -34,6 +35,7 @@ from service.api.decode import rgb_size  # noqa: E402
 from service.api.handler import segment_view  # noqa: E402
 from service.api.pipeline import (  # noqa: E402
     SegmentParams,
+    StageTimer,
     depth_input,
     rgb_input,
     run_segment,
@@ -45,6 +47,7 @@ from service.perception.consistency import mc_scores  # noqa: E402
 from service.settings import Settings  # noqa: E402
 
 
+@functools.cache
 def load_scene(height: int, width: int, rgb_format: str = ".png") -> tuple[bytes, bytes]:
     """The repo's sample scene resized to ``height`` x ``width``: RGB as ``rgb_format``
     (".png" or ".jpg", quality 90), depth as 16-bit PNG."""
@@ -58,23 +61,42 @@ def load_scene(height: int, width: int, rgb_format: str = ".png") -> tuple[bytes
     return rgb_bytes, cv2.imencode(".png", depth)[1].tobytes()
 
 
-def bench_overhead(model: OnnxModel, settings: Settings, reps: int) -> dict[str, dict]:
-    """Stage medians of a 480x640 request, per RGB upload format (interleaved runs)."""
-    uploads = {fmt: load_scene(480, 640, fmt) for fmt in (".png", ".jpg")}
-    params = SegmentParams(model.info.score_threshold, 0.5, 0.5, None, False)
-    rows: dict[str, list[dict]] = {fmt: [] for fmt in uploads}
+def request_params(model: OnnxModel) -> SegmentParams:
+    return SegmentParams(model.info.score_threshold, 0.5, 0.5, None, False)
+
+
+def interleaved(
+    runs: dict[str, Callable[[], dict[str, float]]], reps: int
+) -> dict[str, list[dict[str, float]]]:
+    """``reps`` rounds of every run in turn (so background load hits all alike), after one
+    untimed round that warms caches: the rows each run returned, per run."""
+    rows: dict[str, list[dict[str, float]]] = {name: [] for name in runs}
     for i in range(reps + 1):
-        for fmt, (rgb, depth) in uploads.items():
-            row = _timed_request(model, settings, params, rgb, depth)
-            if i:  # the first round warms caches
-                rows[fmt].append(row)
+        for name, run in runs.items():
+            row = run()
+            if i:
+                rows[name].append(row)
+    return rows
+
+
+def medians(rows: list[dict[str, float]]) -> dict[str, float]:
+    return {k: statistics.median(r[k] for r in rows) for k in rows[0]}
+
+
+def bench_overhead(model: OnnxModel, settings: Settings, reps: int) -> dict[str, dict]:
+    """Stage medians of a 480x640 request, per RGB upload format."""
+    params = request_params(model)
+    runs = {
+        fmt: functools.partial(_timed_request, model, settings, params, *load_scene(480, 640, fmt))
+        for fmt in (".png", ".jpg")
+    }
     out = {}
-    for fmt, runs in rows.items():
-        med = {k: statistics.median(r[k] for r in runs) for k in runs[0] if k != "n_objects"}
+    for fmt, rows in interleaved(runs, reps).items():
+        med = medians(rows)
         # Per run, then the median: the model's own jitter (+-3 ms) would swamp a difference
         # of two medians.
-        med["overhead"] = statistics.median(r["total"] - r["inference"] for r in runs)
-        out[fmt] = {**med, "n_objects": runs[0]["n_objects"]}
+        med["overhead"] = statistics.median(r["total"] - r["inference"] for r in rows)
+        out[fmt] = med
     return out
 
 
@@ -82,25 +104,20 @@ def bench_input_chains(settings: Settings, model: OnnxModel, reps: int) -> dict[
     """Stage medians (s) of each modality's input chain alone, one after the other: what the
     side-by-side input stage of a 480x640 request is made of."""
     h, w = model.info.input_height, model.info.input_width
-    params = SegmentParams(model.info.score_threshold, 0.5, 0.5, None, False)
+    params = request_params(model)
     png_rgb, depth = load_scene(480, 640, ".png")
     jpeg_rgb, _ = load_scene(480, 640, ".jpg")
     frame = rgb_size(png_rgb, settings.max_pixels)
-    chains = {
-        "RGB PNG": lambda: rgb_input(png_rgb, frame, settings, w, h).timer.times,
-        "RGB JPEG": lambda: rgb_input(jpeg_rgb, frame, settings, w, h).timer.times,
-        "depth PNG": lambda: depth_input(depth, frame, settings, params, w, h).timer.times,
+
+    def with_total(timer: StageTimer) -> dict[str, float]:
+        return {**timer.times, "total": sum(timer.times.values())}
+
+    runs = {
+        "RGB PNG": lambda: with_total(rgb_input(png_rgb, frame, settings, w, h).timer),
+        "RGB JPEG": lambda: with_total(rgb_input(jpeg_rgb, frame, settings, w, h).timer),
+        "depth PNG": lambda: with_total(depth_input(depth, frame, settings, params, w, h).timer),
     }
-    runs: dict[str, list[dict[str, float]]] = {name: [] for name in chains}
-    for i in range(reps + 1):
-        for name, chain in chains.items():
-            times = chain()
-            if i:  # the first round warms caches
-                runs[name].append({**times, "total": sum(times.values())})
-    return {
-        name: {k: statistics.median(r[k] for r in rows) for k in rows[0]}
-        for name, rows in runs.items()
-    }
+    return {name: medians(rows) for name, rows in interleaved(runs, reps).items()}
 
 
 def _timed_request(
@@ -118,7 +135,7 @@ def _timed_request(
         "encode": t2 - t1,
         "json": t3 - t2,
         "total": t3 - t0,
-        "n_objects": len(result.objects),
+        "n_objects": float(len(result.objects)),
     }
 
 
@@ -262,7 +279,7 @@ def main() -> int:
     overhead = bench_overhead(model, settings, args.reps)
     png, jpg = overhead[".png"], overhead[".jpg"]
     print(
-        f"\n[1] 480x640 request, {png['n_objects']} objects, 16-bit PNG depth, median of "
+        f"\n[1] 480x640 request, {png['n_objects']:.0f} objects, 16-bit PNG depth, median of "
         f"{args.reps} (ms):"
     )
     print(f"    {'stage':12s} {'RGB PNG':>8s} {'RGB JPEG':>9s}")

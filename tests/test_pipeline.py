@@ -22,7 +22,8 @@ from model_export.training import load_checkpoint  # noqa: E402
 from service.cli import main  # noqa: E402
 
 SIZE = "96x128"
-MARGIN = 0.015  # the parity export's score threshold (0.01) plus a margin
+PARITY_THRESHOLD = 0.01  # low, so that even the barely trained model's RGB-off pass detects
+MARGIN = PARITY_THRESHOLD + 0.005
 
 
 @pytest.fixture(scope="module")
@@ -77,17 +78,20 @@ def test_export_writes_groupnorm_as_per_channel_means(trained: dict[str, Path]) 
     assert "GlobalAveragePool" in ops and "InstanceNormalization" not in ops
 
 
+@pytest.fixture(scope="module")
+def parity(trained: dict[str, Path]) -> tuple[TorchPredictor, OnnxPredictor, BinPickingDataset]:
+    """The trained checkpoint eager and exported, at the parity score threshold."""
+    model, _ = load_checkpoint(trained["run"] / "last.pt", {"score_threshold": PARITY_THRESHOLD})
+    path = trained["root"] / "parity.onnx"
+    export_onnx(model, path, ("fused", "rgb", "depth"), "parity", "0")
+    return TorchPredictor(model), OnnxPredictor(path), BinPickingDataset(trained["data"], (96, 128))
+
+
 @pytest.mark.parametrize("condition", list(CONDITION_PRESENCE))
 def test_onnx_matches_eager_torch_on_generated_scenes(
-    trained: dict[str, Path], condition: str
+    parity: tuple[TorchPredictor, OnnxPredictor, BinPickingDataset], condition: str
 ) -> None:
-    # A low score threshold, so that even the barely trained model's RGB-off pass has detections.
-    model, _ = load_checkpoint(trained["run"] / "last.pt", {"score_threshold": 0.01})
-    path = trained["root"] / "parity.onnx"
-    if not path.exists():
-        export_onnx(model, path, ("fused", "rgb", "depth"), "parity", "0")
-    eager, onnx = TorchPredictor(model), OnnxPredictor(path)
-    dataset = BinPickingDataset(trained["data"], (96, 128))
+    eager, onnx, dataset = parity
     presence = CONDITION_PRESENCE[condition]
     compared = 0
     for i in range(len(dataset)):

@@ -13,6 +13,7 @@ from ops_helpers import (
     PROMETHEUS_YML,
     allowed_series,
     check_expr,
+    run_ok,
 )
 
 
@@ -29,31 +30,19 @@ def _alerts() -> list[dict[str, Any]]:
 
 
 def _promtool(promtool: str, *args: str) -> subprocess.CompletedProcess[str]:
-    return subprocess.run(
-        [promtool, *args],
-        capture_output=True,
-        text=True,
-        timeout=120,
-        check=False,
-        cwd=ALERTS.parent,
-    )
+    return run_ok([promtool, *args], timeout=120, cwd=ALERTS.parent)
 
 
 def test_promtool_check_rules(promtool: str) -> None:
-    result = _promtool(promtool, "check", "rules", ALERTS.name)
-    assert result.returncode == 0, result.stdout + result.stderr
-    assert "SUCCESS" in result.stdout
+    assert "SUCCESS" in _promtool(promtool, "check", "rules", ALERTS.name).stdout
 
 
 def test_promtool_check_config(promtool: str) -> None:
-    result = _promtool(promtool, "check", "config", PROMETHEUS_YML.name)
-    assert result.returncode == 0, result.stdout + result.stderr
+    _promtool(promtool, "check", "config", PROMETHEUS_YML.name)
 
 
 def test_promtool_test_rules(promtool: str) -> None:
-    result = _promtool(promtool, "test", "rules", ALERTS_TEST.name)
-    assert result.returncode == 0, result.stdout + result.stderr
-    assert "SUCCESS" in result.stdout
+    assert "SUCCESS" in _promtool(promtool, "test", "rules", ALERTS_TEST.name).stdout
 
 
 EXPECTED_ALERTS = {

@@ -14,7 +14,7 @@ from pathlib import Path
 import pytest
 import yaml
 from ops_helpers import run_ok
-from ops_live import free_port, http_get, service_env, stop, wait_until_ok
+from ops_live import free_port, http_get, running_server, service_env
 
 REPO = Path(__file__).resolve().parents[2]
 DOCKERFILE = REPO / "docker" / "Dockerfile"
@@ -231,17 +231,15 @@ def test_image_install_steps_in_a_fresh_venv(tmp_path: Path, model_path: Path) -
     env.update({"MMRNET_HOST": "127.0.0.1", "MMRNET_PORT": str(port)})
     cmd = shlex.split(dict(runtime)["CMD"].strip("[]").replace(",", " "))
     assert cmd == ["mmrnet", "serve"]
-    log = tmp_path / "serve.log"
-    with log.open("wb") as out:
-        proc = subprocess.Popen(
-            [str(venv / "bin" / cmd[0]), *cmd[1:]],
-            cwd=root / "opt" / "mmrnet",
-            env=service_env(**env),
-            stdout=out,
-            stderr=subprocess.STDOUT,
-        )
-    try:
-        wait_until_ok(f"http://127.0.0.1:{port}/readyz", timeout_s=180, proc=proc)
+    with running_server(
+        "the image's service",
+        [str(venv / "bin" / cmd[0]), *cmd[1:]],
+        f"http://127.0.0.1:{port}/readyz",
+        tmp_path / "serve.log",
+        180,
+        root / "opt" / "mmrnet",
+        service_env(**env),
+    ):
         health = subprocess.run(  # the image's HEALTHCHECK command
             [str(venv / "bin" / "python"), str(root / "opt" / "mmrnet" / "healthcheck.py")],
             env=service_env(**env),
@@ -253,7 +251,3 @@ def test_image_install_steps_in_a_fresh_venv(tmp_path: Path, model_path: Path) -
         assert status == 200 and b"<html" in body.lower()
         status, _ = http_get(f"http://127.0.0.1:{port}/v1/model")
         assert status == 200
-    finally:
-        stop(proc)
-        if proc.returncode not in (0, -15):
-            print(log.read_text(errors="replace")[-3000:])
