@@ -32,7 +32,7 @@ def paste_mask(
     """One [M, M] box-frame mask probability -> bool mask over ``window`` (``paste_window``)."""
     ix0, iy0, ix1, iy1 = window
     if ix1 <= ix0 or iy1 <= iy0:
-        return np.zeros((max(iy1 - iy0, 0), max(ix1 - ix0, 0)), dtype=bool)
+        return np.zeros((iy1 - iy0, ix1 - ix0), dtype=bool)  # paste_window: never negative
     sy, sx = scale
     x0, y0, x1, y1 = box[0] * sx, box[1] * sy, box[2] * sx, box[3] * sy
     bw, bh = max(x1 - x0, 1e-3), max(y1 - y0, 1e-3)
