@@ -65,6 +65,19 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--resume", action="store_true", help="continue from OUT/last.pt")
     parser.add_argument("--limit", type=int, help="use only the first N training scenes")
     parser.add_argument(
+        "--init-from",
+        type=Path,
+        metavar="PATH",
+        help="warm-start the weights from a checkpoint (last.pt), a committed weights file "
+        "(models/*.weights.pt) or an exported ONNX; the card then lists its earlier segments",
+    )
+    parser.add_argument(
+        "--ema-decay",
+        type=float,
+        default=0.999,
+        help="decay of the weight EMA that validation reports and export ships",
+    )
+    parser.add_argument(
         "--time-budget", type=float, help="stop (with a checkpoint) after this many minutes"
     )
 
@@ -98,6 +111,8 @@ def run(args: argparse.Namespace) -> int:
         limit=args.limit,
         time_budget_s=args.time_budget * 60 if args.time_budget else None,
         command=args.command_line,
+        init_from=args.init_from,
+        ema_decay=args.ema_decay,
     )
     Trainer(settings).fit()
     return 0

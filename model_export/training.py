@@ -48,10 +48,13 @@ class TrainSettings:
     limit: int | None
     time_budget_s: float | None
     command: str
+    init_from: Path | None = None
+    ema_decay: float = 0.999
 
     def record(self) -> dict[str, Any]:
         """Flat, JSON-ready settings (schedule fields at top level) for run.json and checkpoints."""
         fields = {k: v for k, v in asdict(self).items() if k != "schedule"}
+        fields["init_from"] = str(self.init_from) if self.init_from else None
         fields.update(asdict(self.schedule))
         return {k: str(v) if isinstance(v, Path) else v for k, v in fields.items()}
 
@@ -118,11 +121,23 @@ class Trainer:
             variant=settings.variant, input_height=settings.size[0], input_width=settings.size[1]
         )
         self.model = build_model(self.config).to(self.device)
+        # Earlier segments of this model's schedule (across runs and machines), then this one.
+        self.prior_segments: list[dict[str, Any]] = []
+        if settings.init_from is not None:
+            self._init_weights(settings.init_from)
+        # Weight EMA: what validation reports and export ships (detectors trained from
+        # scratch gain from it; the log keeps the raw weights' AP beside it).
+        self.ema = torch.optim.swa_utils.AveragedModel(
+            self.model,
+            multi_avg_fn=torch.optim.swa_utils.get_ema_multi_avg_fn(settings.ema_decay),
+            use_buffers=True,
+        )
         self.optimizer = torch.optim.AdamW(
             self.model.parameters(), lr=settings.schedule.lr, weight_decay=1e-4
         )
         self.step = 0
         self.elapsed_s = 0.0
+        self.segment_start_step, self.segment_start_elapsed = 0, 0.0
         self.condition_rng = np.random.default_rng((settings.seed, self.rank, 7))
         settings.out.mkdir(parents=True, exist_ok=True)
         if settings.resume and (settings.out / "last.pt").exists():
@@ -186,6 +201,7 @@ class Trainer:
             rgb, depth, targets = next(batches)
             condition = self.draw_condition()
             losses = self._train_step(rgb, depth, targets, condition)
+            self.ema.update_parameters(self.model)
             self.step += 1
             self.elapsed_s = base_elapsed + time.monotonic() - started
             bar.update(1)
@@ -230,16 +246,20 @@ class Trainer:
         }
 
     def _validate(self, val: BinPickingDataset) -> None:
+        """Validation AP of the EMA weights (``val``, what export ships) and the raw ones."""
         if self.rank != 0:
             return
-        self.model.eval()
-        predictor = TorchPredictor(self.model, passes=("fused",))
-        with torch.no_grad():
-            result = {c: evaluate_ap(predictor, val, c) for c in CONDITIONS}
+        record: dict[str, Any] = {"step": self.step}
+        for key, model in (("val", self.ema.module), ("val_raw", self.model)):
+            model.eval()
+            predictor = TorchPredictor(model, passes=("fused",))
+            with torch.no_grad():
+                record[key] = {c: evaluate_ap(predictor, val, c) for c in CONDITIONS}
         self.model.train()
-        self._log({"step": self.step, "val": result})
-        summary = ", ".join(f"{c} mask AP {r['mask_ap']:.1f}" for c, r in result.items())
-        print(f"\n[val @ {self.step}] {summary}", flush=True)
+        self._log(record)
+        for key in ("val", "val_raw"):
+            summary = ", ".join(f"{c} mask AP {r['mask_ap']:.1f}" for c, r in record[key].items())
+            print(f"\n[{key} @ {self.step}] {summary}", flush=True)
 
     # -- persistence --------------------------------------------------------------------
     def _log(self, record: dict[str, Any]) -> None:
@@ -268,6 +288,8 @@ class Trainer:
             return
         state = {
             "model": self.model.state_dict(),
+            "ema": self.ema.module.state_dict(),
+            "segments": self.segments(),
             "optimizer": self.optimizer.state_dict(),
             "step": self.step,
             "elapsed_s": self.elapsed_s,
@@ -280,12 +302,46 @@ class Trainer:
         torch.save(state, tmp)
         tmp.replace(self.s.out / "last.pt")
 
+    def segments(self) -> list[dict[str, Any]]:
+        """Every segment of this model's schedule so far: earlier runs', then this run's."""
+        data = dataset_info(self.s.data)
+        current = {
+            "command": self.s.command,
+            "init_from": str(self.s.init_from) if self.s.init_from else None,
+            "data": data.get("path"),
+            "data_seed": data.get("seed"),
+            "data_generator": data.get("generator"),
+            "train_scenes": data.get("num_scenes"),
+            "steps": self.step - self.segment_start_step,
+            "batch_size": self.s.schedule.batch_size,
+            "peak_lr": self.s.schedule.lr,
+            "wall_time_s": round(self.elapsed_s - self.segment_start_elapsed),
+            "hardware": hardware_description(self.device),
+            "world_size": int(os.environ.get("WORLD_SIZE", "1")),
+        }
+        return [*self.prior_segments, current]
+
+    def _init_weights(self, path: Path) -> None:
+        """Warm-start from a checkpoint, a committed weights file or an exported ONNX."""
+        from model_export.weights import load_init_weights
+
+        state_dict, _, metadata = load_init_weights(path)
+        self.model.load_state_dict(state_dict)
+        self.prior_segments = list(metadata.get("segments", []))
+        print(f"initialised from {path} ({len(self.prior_segments)} earlier segments)", flush=True)
+
     def _load(self, path: Path) -> None:
         state = torch.load(path, map_location=self.device, weights_only=False)
         self.model.load_state_dict(state["model"])
+        if "ema" in state:
+            self.ema.module.load_state_dict(state["ema"])
+        self.prior_segments = list(state.get("segments", [{}])[:-1])
         self.optimizer.load_state_dict(state["optimizer"])
         self.step = state["step"]
         self.elapsed_s = state["elapsed_s"]
+        current = state.get("segments", [{}])[-1]
+        self.segment_start_step = self.step - current.get("steps", self.step)
+        self.segment_start_elapsed = self.elapsed_s - current.get("wall_time_s", self.elapsed_s)
         self.condition_rng.bit_generator.state = state["condition_rng"]
         print(f"resumed from {path} at step {self.step}", flush=True)
 
@@ -314,7 +370,7 @@ TEST_TIME_FIELDS = (
 def load_checkpoint(
     path: str | Path, test_time: dict[str, Any] | None = None
 ) -> tuple[torch.nn.Module, dict[str, Any]]:
-    """A trained model (eval mode, CPU) and its checkpoint metadata.
+    """A trained model (eval mode, CPU; its EMA weights if it has them) and its metadata.
 
     ``test_time`` overrides inference-only settings (``TEST_TIME_FIELDS``), e.g. fewer
     proposals for a faster exported model.
@@ -325,8 +381,10 @@ def load_checkpoint(
     if unknown:
         raise ValueError(f"not inference-only settings: {sorted(unknown)}")
     model = build_model(ModelConfig(**{**state["config"], **overrides}))
-    model.load_state_dict(state["model"])
-    return model.eval(), {k: v for k, v in state.items() if k not in ("model", "optimizer")}
+    # The EMA weights where the run kept them: those are what validation measured.
+    model.load_state_dict(state.get("ema", state["model"]))
+    skip = ("model", "ema", "optimizer")
+    return model.eval(), {k: v for k, v in state.items() if k not in skip}
 
 
 def plot_curves(run_dir: Path) -> None:

@@ -17,7 +17,8 @@ pytest.importorskip("pybullet")
 from pycocotools.coco import COCO
 
 from model_export.sim import MATERIALS, POOLS, pool_for_split
-from model_export.sim.pools import parse_size
+from model_export.sim.domain import KIND_OBJECT_ID, SEEN, SHIFTED
+from model_export.sim.pools import object_ids_for_split, parse_size
 from model_export.sim.sensor import ObjectLayer, linearize_depth, sensor_depth
 from model_export.sim.writer import PARTS_DIR, SimError, generate
 
@@ -98,8 +99,12 @@ def test_depth_png_is_uint16_millimetres_with_zero_invalid(dataset: Path, coco: 
 def test_materials_tagged_and_object_ids_in_seen_pool(coco: COCO) -> None:
     mats = {a["material"] for a in coco.dataset["annotations"]}
     assert mats <= set(MATERIALS) and len(mats) >= 4
-    seen = pool_for_split("train")
+    seen = object_ids_for_split("train")
     assert all(a["object_id"] in seen for a in coco.dataset["annotations"])
+    kinds = {a["kind"] for a in coco.dataset["annotations"]}
+    assert "mesh" in kinds and kinds - {"mesh"}, "procedural kinds are drawn too"
+    for a in coco.dataset["annotations"]:
+        assert (a["kind"] == "mesh") == (a["object_id"] in pool_for_split("train"))
 
 
 def _per_material(root: Path, coco: COCO) -> dict[str, dict[str, list[float]]]:
@@ -159,17 +164,48 @@ def test_resume_refuses_other_settings(dataset: Path) -> None:
         generate(dataset, "train", SCENES, SEED + 1, height=H, width=W, progress=False)
 
 
-def test_pools_disjoint_and_test_novel_uses_novel_pool(tmp_path: Path, coco: COCO) -> None:
-    assert not set(POOLS["seen"]) & set(POOLS["novel"])
-    assert set(POOLS["seen"]) | set(POOLS["novel"]) == set(range(1000))
+def test_pools_disjoint_and_novel_splits_use_novel_objects(tmp_path: Path, coco: COCO) -> None:
+    pools = [set(POOLS[k]) for k in ("seen", "novel-val", "novel-test")]
+    assert sum(map(len, pools)) == len(set.union(*pools)) == 1000
     for split in ("train", "val", "test"):
         assert pool_for_split(split) == POOLS["seen"]
+    flat = KIND_OBJECT_ID["flat"]  # thin items are a material, drawn in every split
+    seen_ids = object_ids_for_split("train") - {flat}
+    for split in ("val-novel", "test-novel"):
+        assert not (object_ids_for_split(split) - {flat}) & seen_ids
+    # The two shifted splits share procedural kinds (drawn anew per scene), never meshes.
+    assert not set(pool_for_split("val-novel")) & set(pool_for_split("test-novel"))
     generate(tmp_path, "test-novel", 3, SEED, height=H, width=W, workers=1, progress=False)
     novel = COCO(str(tmp_path / "annotations.json"))
     novel_ids = {a["object_id"] for a in novel.dataset["annotations"]}
     train_ids = {a["object_id"] for a in coco.dataset["annotations"]}
-    assert novel_ids and novel_ids <= set(POOLS["novel"])
-    assert not novel_ids & train_ids
+    assert novel_ids and novel_ids <= object_ids_for_split("test-novel")
+    assert not (novel_ids - {flat}) & train_ids
+
+
+def test_shifted_domain_lies_outside_the_training_ranges() -> None:
+    """test-novel is a shift of camera, container, light and objects, not just other meshes."""
+    for field in ("camera_distance_m", "camera_tilt_deg", "camera_roll_deg", "container_hue",
+                  "container_half_m", "light_elevation_deg", "light_colour_drop", "light_ambient",
+                  "exposure_gain", "object_scale"):  # fmt: skip
+        (a, b), (c, d) = getattr(SEEN, field), getattr(SHIFTED, field)
+        assert b <= c or d <= a, f"{field}: {SEEN.name} {a}-{b} overlaps {SHIFTED.name} {c}-{d}"
+    (a, b), (c, d) = SEEN.fov_deg, SHIFTED.fov_deg
+    assert d <= a or b <= c
+    assert not (set(SEEN.kinds) - {"mesh"}) & set(SHIFTED.kinds)
+
+
+def test_ground_truth_geometry_is_consistent(dataset: Path, coco: COCO) -> None:
+    """The visible centroid, taken to the world by camera_to_world, sits on its object."""
+    for img in coco.dataset["images"]:
+        cam_to_world = np.asarray(img["camera_to_world"])
+        assert np.allclose(cam_to_world[:3, :3] @ cam_to_world[:3, :3].T, np.eye(3), atol=1e-6)
+        assert cam_to_world[2, 2] < -0.8, "the camera looks down"
+        for ann in coco.imgToAnns[img["id"]]:
+            world = cam_to_world @ np.array([*ann["visible_centroid_m"], 1.0])
+            # Objects are < ~15 cm across: the visible surface's centre is near the body's.
+            assert np.linalg.norm(world[:3] - ann["pose"]["position"]) < 0.12
+            assert world[2] > -0.02, "visible surfaces are above the container floor"
 
 
 def test_splits_get_different_scenes(dataset: Path, tmp_path: Path) -> None:

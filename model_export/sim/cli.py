@@ -22,7 +22,7 @@ def _size(text: str) -> tuple[int, int]:
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Register the ``mmrnet sim`` options."""
-    seen, novel = POOLS["seen"], POOLS["novel"]
+    seen = POOLS["seen"]
     parser.add_argument(
         "--out",
         required=True,
@@ -36,9 +36,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         default=argparse.SUPPRESS,  # no "(default: None)" in --help
         choices=SPLITS,
         help=(
-            f"which split to generate: train/val/test use objects "
-            f"{seen.start:03d}-{seen.stop - 1:03d} of pybullet_data/random_urdfs, test-novel "
-            f"the disjoint objects {novel.start:03d}-{novel.stop - 1:03d}; each split gets "
+            f"which split to generate: train/val/test draw objects "
+            f"{seen.start:03d}-{seen.stop - 1:03d} of pybullet_data/random_urdfs and the "
+            "training ranges of camera, container and light; val-novel and test-novel draw "
+            "disjoint objects and shifted ranges (docs/simulation.md); each split gets "
             "different scenes for the same seed"
         ),
     )

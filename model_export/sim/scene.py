@@ -19,7 +19,14 @@ from typing import Any
 import cv2
 import numpy as np
 
-from model_export.sim.pools import MATERIAL_PROBS, MATERIALS, SPLIT_CODE, pool_for_split
+from model_export.sim.domain import KIND_OBJECT_ID, Domain
+from model_export.sim.pools import (
+    MATERIAL_PROBS,
+    MATERIALS,
+    SPLIT_CODE,
+    domain_for_split,
+    pool_for_split,
+)
 from model_export.sim.sensor import (
     ObjectLayer,
     busy_texture,
@@ -52,7 +59,8 @@ class SceneResult:
     rgb: np.ndarray  # uint8[H, W, 3], RGB order
     depth_mm: np.ndarray  # uint16[H, W], 0 = invalid
     intrinsics: dict[str, float]
-    objects: list[dict[str, Any]]  # mask (bool[H, W]), material, object_id
+    camera_to_world: list[list[float]]  # 4x4, OpenCV camera axes (x right, y down, z forward)
+    objects: list[dict[str, Any]]  # mask, material, kind, object_id, pose, visible centroid
     timings: dict[str, float] = field(default_factory=dict)
 
 
@@ -83,7 +91,8 @@ class SceneSimulator:
 
     # -- world ----------------------------------------------------------------------------
 
-    def _reset_world(self, rng: np.random.Generator) -> None:
+    def _reset_world(self, rng: np.random.Generator, domain: Domain) -> float:
+        """Ground, container and their looks; returns the half-size (m) objects drop within."""
         p, c = self.p, self.client
         p.resetSimulation(physicsClientId=c)
         p.setGravity(0, 0, -9.81, physicsClientId=c)
@@ -95,21 +104,75 @@ class SceneSimulator:
         )
         floor = _random_colour(rng, sat=(0.0, 0.4), val=(0.2, 0.8))
         p.changeVisualShape(plane, -1, rgbaColor=[*floor, 1.0], physicsClientId=c)
-        tray = p.loadURDF(
-            os.path.join(self.data_path, "tray", "traybox.urdf"),
-            [0, 0, 0],
-            p.getQuaternionFromEuler([0, 0, rng.uniform(-0.3, 0.3)]),
-            useFixedBase=True,
-            physicsClientId=c,
-        )
-        tint = _random_colour(rng, sat=(0.0, 0.6), val=(0.5, 1.0))
-        p.changeVisualShape(tray, -1, rgbaColor=[*tint, 1.0], physicsClientId=c)
-        if rng.random() < 0.4:
-            # A busy tray texture makes RGB alone harder; the tray mesh has UVs, objects don't.
-            tex_id = p.loadTexture(
-                self._tray_texture(int(rng.integers(0, TEXTURE_BANK))), physicsClientId=c
+        if rng.random() < domain.floor_textured:
+            self._texture(plane, rng, domain)
+        kinds = list(domain.containers)
+        probs = np.array([domain.containers[k] for k in kinds])
+        kind = kinds[int(rng.choice(len(kinds), p=probs / probs.sum()))]
+        hue = rng.uniform(*domain.container_hue)
+        tint = [*colorsys.hsv_to_rgb(hue, rng.uniform(0.0, 0.7), rng.uniform(0.45, 1.0)), 1.0]
+        yaw = rng.uniform(-0.3, 0.3)
+        if kind == "traybox":
+            parts = [
+                p.loadURDF(
+                    os.path.join(self.data_path, "tray", "traybox.urdf"),
+                    [0, 0, 0],
+                    p.getQuaternionFromEuler([0, 0, yaw]),
+                    useFixedBase=True,
+                    physicsClientId=c,
+                )
+            ]
+            drop_half = TRAY_HALF_INNER
+        else:
+            half = rng.uniform(*domain.container_half_m, 2)
+            wall = rng.uniform(*domain.wall_height_m[kind])
+            parts = self._build_container(half, wall, yaw)
+            drop_half = float(min(half)) - 0.03
+        for part in parts:
+            p.changeVisualShape(part, -1, rgbaColor=tint, physicsClientId=c)
+        if rng.random() < domain.container_textured:
+            # A busy container floor makes RGB alone harder; the tray mesh and boxes have UVs.
+            self._texture(parts[0], rng, domain)
+        return drop_half
+
+    def _build_container(self, half: np.ndarray, wall: float, yaw: float) -> list[int]:
+        """A floor slab and four walls (fixed bodies) with inner half-size ``half``; floor first."""
+        p, c = self.p, self.client
+        t = 0.01  # slab thickness
+        hx, hy = float(half[0]), float(half[1])
+        slabs = [
+            ([hx + t, hy + t, t / 2], [0.0, 0.0, -t / 2]),
+            ([t / 2, hy + t, wall / 2], [hx + t / 2, 0.0, wall / 2]),
+            ([t / 2, hy + t, wall / 2], [-hx - t / 2, 0.0, wall / 2]),
+            ([hx, t / 2, wall / 2], [0.0, hy + t / 2, wall / 2]),
+            ([hx, t / 2, wall / 2], [0.0, -hy - t / 2, wall / 2]),
+        ]
+        cy, sy = np.cos(yaw), np.sin(yaw)
+        quat = p.getQuaternionFromEuler([0, 0, yaw])
+        bodies = []
+        for extents, (x, y, z) in slabs:
+            bodies.append(
+                p.createMultiBody(
+                    baseMass=0.0,
+                    baseCollisionShapeIndex=p.createCollisionShape(
+                        p.GEOM_BOX, halfExtents=extents, physicsClientId=c
+                    ),
+                    baseVisualShapeIndex=p.createVisualShape(
+                        p.GEOM_BOX, halfExtents=extents, physicsClientId=c
+                    ),
+                    basePosition=[cy * x - sy * y, sy * x + cy * y, z],
+                    baseOrientation=quat,
+                    physicsClientId=c,
+                )
             )
-            p.changeVisualShape(tray, -1, textureUniqueId=tex_id, physicsClientId=c)
+        return bodies
+
+    def _texture(self, body: int, rng: np.random.Generator, domain: Domain) -> None:
+        # The shifted domain draws from its own half of the bank: patterns training never saw.
+        offset = 0 if domain.name == "seen" else TEXTURE_BANK
+        k = offset + int(rng.integers(0, TEXTURE_BANK))
+        tex_id = self.p.loadTexture(self._tray_texture(k), physicsClientId=self.client)
+        self.p.changeVisualShape(body, -1, textureUniqueId=tex_id, physicsClientId=self.client)
 
     def _tray_texture(self, k: int) -> str:
         """Path of bank texture ``k``, written on first use.
@@ -127,40 +190,30 @@ class SceneSimulator:
             os.replace(tmp, path)
         return path
 
-    def _drop_objects(self, rng: np.random.Generator, split: str) -> list[dict[str, Any]]:
-        """Create 3-20 objects above the tray without initial overlap; return their specs."""
+    def _drop_objects(
+        self, rng: np.random.Generator, split: str, domain: Domain, drop_half: float
+    ) -> list[dict[str, Any]]:
+        """Create the scene's objects above the container without overlap; return their specs.
+
+        With ``domain.cluster_prob`` a run of 3-8 of them are identical items (same shape, size
+        and look), as a bin of one product holds.
+        """
         p, c = self.p, self.client
-        pool = pool_for_split(split)
-        n = int(rng.integers(3, 21))
-        mats = list(MATERIAL_PROBS)
-        probs = np.array([MATERIAL_PROBS[m] for m in mats])
+        lo_n, hi_n = domain.objects_per_scene
+        n = int(rng.integers(lo_n, hi_n + 1))
+        designs = [_design_object(rng, split, domain) for _ in range(n)]
+        if n >= 4 and rng.random() < domain.cluster_prob:
+            first = int(rng.integers(0, n - 2))
+            for i in range(first + 1, min(n, first + int(rng.integers(3, 9)))):
+                designs[i] = designs[first]
         specs: list[dict[str, Any]] = []
         top = 0.03  # height of the highest object so far: new ones start above it
-        for _ in range(n):
-            object_id = int(pool[int(rng.integers(0, len(pool)))])
-            material = mats[int(rng.choice(len(mats), p=probs / probs.sum()))]
-            scale = BASE_MESH_SCALE * rng.uniform(0.7, 1.4) * rng.uniform(0.85, 1.15, 3)
-            if material == "thin":
-                scale[int(rng.integers(0, 3))] *= rng.uniform(0.08, 0.2)
-            rgba, specular, params = _appearance(rng, material)
-            mesh = os.path.join(
-                self.data_path, "random_urdfs", f"{object_id:03d}", f"{object_id:03d}.obj"
-            )
-            col = p.createCollisionShape(
-                p.GEOM_MESH, fileName=mesh, meshScale=scale.tolist(), physicsClientId=c
-            )
-            vis = p.createVisualShape(
-                p.GEOM_MESH,
-                fileName=mesh,
-                meshScale=scale.tolist(),
-                rgbaColor=rgba,
-                specularColor=specular,
-                physicsClientId=c,
-            )
-            xy = rng.uniform(-TRAY_HALF_INNER, TRAY_HALF_INNER, 2)
+        for design in designs:
+            col, vis = self._shapes(design)
+            xy = rng.uniform(-drop_half, drop_half, 2)
             quat = _random_quaternion(rng)
             body = p.createMultiBody(
-                baseMass=0.05 + 0.1 * float(np.prod(scale / BASE_MESH_SCALE)),
+                baseMass=design["mass"],
                 baseCollisionShapeIndex=col,
                 baseVisualShapeIndex=vis,
                 basePosition=[xy[0], xy[1], 1.0],
@@ -175,9 +228,45 @@ class SceneSimulator:
             top = z + (hi[2] - 1.0)
             p.changeDynamics(body, -1, lateralFriction=rng.uniform(0.4, 1.0), physicsClientId=c)
             specs.append(
-                {"body": body, "object_id": object_id, "material": material, "params": params}
+                {
+                    "body": body,
+                    "object_id": design["object_id"],
+                    "kind": design["kind"],
+                    "material": design["material"],
+                    "params": design["params"],
+                }
             )
         return specs
+
+    def _shapes(self, design: dict[str, Any]) -> tuple[int, int]:
+        """pybullet collision and visual shapes of one designed object."""
+        p, c = self.p, self.client
+        look = {
+            "rgbaColor": design["rgba"],
+            "specularColor": design["specular"],
+            "physicsClientId": c,
+        }
+        kind, size = design["kind"], design["size"]
+        if kind in ("box", "flat"):
+            col = p.createCollisionShape(p.GEOM_BOX, halfExtents=size, physicsClientId=c)
+            vis = p.createVisualShape(p.GEOM_BOX, halfExtents=size, **look)
+        elif kind in ("can", "bottle"):
+            geom = p.GEOM_CYLINDER if kind == "can" else p.GEOM_CAPSULE
+            radius, length = size
+            col = p.createCollisionShape(geom, radius=radius, height=length, physicsClientId=c)
+            vis = p.createVisualShape(geom, radius=radius, length=length, **look)
+        else:  # meshes: random_urdfs, or a stock mesh scaled into a pouch or a ring
+            mesh = {
+                "pouch": "sphere_smooth.obj",
+                "ring": os.path.join("torus", "torus_textured.obj"),
+            }.get(kind, os.path.join("random_urdfs", f"{design['object_id']:03d}",
+                                     f"{design['object_id']:03d}.obj"))  # fmt: skip
+            path = os.path.join(self.data_path, mesh)
+            col = p.createCollisionShape(
+                p.GEOM_MESH, fileName=path, meshScale=size, physicsClientId=c
+            )
+            vis = p.createVisualShape(p.GEOM_MESH, fileName=path, meshScale=size, **look)
+        return col, vis
 
     def _settle(self, bodies: list[int]) -> int:
         """Step until every object is nearly still (or MAX_SETTLE_STEPS); return steps taken."""
@@ -198,30 +287,40 @@ class SceneSimulator:
     # -- camera ---------------------------------------------------------------------------
 
     def _camera(
-        self, rng: np.random.Generator, height: int, width: int
+        self, rng: np.random.Generator, domain: Domain, height: int, width: int
     ) -> tuple[list[float], list[float], dict[str, float], dict[str, Any]]:
         p = self.p
         target = [rng.uniform(-0.03, 0.03), rng.uniform(-0.03, 0.03), 0.02]
+        roll = rng.uniform(*domain.camera_roll_deg) * rng.choice([-1.0, 1.0])
         view = p.computeViewMatrixFromYawPitchRoll(
             cameraTargetPosition=target,
-            distance=rng.uniform(0.62, 0.85),
+            distance=rng.uniform(*domain.camera_distance_m),
             yaw=rng.uniform(0.0, 360.0),
-            pitch=-90.0 + rng.uniform(1.0, 12.0),  # roughly top-down; exactly -90 is degenerate
-            roll=0.0,
+            # Tilt from vertical; exactly -90 degrees of pitch is degenerate.
+            pitch=-90.0 + rng.uniform(*domain.camera_tilt_deg),
+            roll=float(roll),
             upAxisIndex=2,
         )
-        fov_v = rng.uniform(40.0, 50.0)
+        fov_v = rng.uniform(*domain.fov_deg)
         proj = p.computeProjectionMatrixFOV(fov_v, width / height, NEAR_M, FAR_M)
         fy = height / (2.0 * np.tan(np.radians(fov_v) / 2.0))
         # Square pixels, principal point at the image centre in the pixel-centre convention
         # (pixel (0, 0) is centred at 0, 0): that is how pybullet's projection maps NDC to pixels.
         intr = {"fx": float(fy), "fy": float(fy), "cx": (width - 1) / 2.0, "cy": (height - 1) / 2.0}
-        light_dir = [rng.uniform(-1, 1), rng.uniform(-1, 1), rng.uniform(1.0, 3.0)]
+        elevation = np.radians(rng.uniform(*domain.light_elevation_deg))
+        azimuth = rng.uniform(0.0, 2.0 * np.pi)
+        colour = rng.uniform(0.9, 1.0, 3)
+        colour[int(rng.integers(0, 3))] -= rng.uniform(*domain.light_colour_drop)
+        ambient = rng.uniform(*domain.light_ambient)
         light = {
-            "lightDirection": light_dir,
-            "lightColor": rng.uniform(0.8, 1.0, 3).tolist(),
+            "lightDirection": [
+                float(np.cos(elevation) * np.cos(azimuth)),
+                float(np.cos(elevation) * np.sin(azimuth)),
+                float(np.sin(elevation)),
+            ],
+            "lightColor": colour.tolist(),
             "lightDistance": 2.0,
-            "lightAmbientCoeff": rng.uniform(0.35, 0.65),
+            "lightAmbientCoeff": ambient,
             "lightDiffuseCoeff": rng.uniform(0.35, 0.65),
             "lightSpecularCoeff": rng.uniform(0.1, 0.5),
             "shadow": int(rng.random() < 0.5),
@@ -263,22 +362,36 @@ class SceneSimulator:
         p, c = self.p, self.client
         rng = scene_rng(seed, split, index)
         t0 = time.perf_counter()
-        self._reset_world(rng)
-        specs = self._drop_objects(rng, split)
+        domain = domain_for_split(split)
+        drop_half = self._reset_world(rng, domain)
+        specs = self._drop_objects(rng, split, domain, drop_half)
         t1 = time.perf_counter()
         steps = self._settle([s["body"] for s in specs])
         t2 = time.perf_counter()
-        view, proj, intr, light = self._camera(rng, height, width)
+        view, proj, intr, light = self._camera(rng, domain, height, width)
         rgb, depth, seg = self._render(height, width, view, proj, light, segmentation=True)
         assert seg is not None
         layers: list[ObjectLayer] = []
         objects: list[dict[str, Any]] = []
+        points = backproject(depth, intr)
         for s in specs:
             mask = seg == s["body"]
             if int(mask.sum()) < MIN_VISIBLE_PX:
                 continue  # fully or almost fully occluded, or outside the view
             layers.append(ObjectLayer(mask=mask, material=s["material"], params=s["params"]))
-            objects.append({"mask": mask, "material": s["material"], "object_id": s["object_id"]})
+            position, orientation = p.getBasePositionAndOrientation(s["body"], physicsClientId=c)
+            objects.append(
+                {
+                    "mask": mask,
+                    "material": s["material"],
+                    "kind": s["kind"],
+                    "object_id": s["object_id"],
+                    # Ground truth for 3D pick geometry: the pose in the world frame and the
+                    # centroid of the visible surface (exact depth, camera frame, metres).
+                    "pose": {"position": list(position), "orientation_xyzw": list(orientation)},
+                    "visible_centroid_m": points[mask].mean(axis=0).tolist(),
+                }
+            )
         behind_rgb = behind_depth = None
         transparent = [s["body"] for s in specs if s["material"] == "transparent"]
         if any(layer.material == "transparent" for layer in layers):
@@ -289,7 +402,7 @@ class SceneSimulator:
                 height, width, view, proj, light, segmentation=False
             )
         t3 = time.perf_counter()
-        final_rgb, highlights = compose_rgb(rng, rgb, behind_rgb, layers)
+        final_rgb, highlights = compose_rgb(rng, rgb, behind_rgb, layers, domain.exposure_gain)
         sensor_params = {
             "noise_k": rng.uniform(0.8e-3, 2.0e-3),  # sigma = k z^2: ~0.5-1.3 mm at 0.8 m
             "edge_jump_m": rng.uniform(0.008, 0.02),
@@ -303,6 +416,7 @@ class SceneSimulator:
             rgb=final_rgb,
             depth_mm=depth_mm,
             intrinsics=intr,
+            camera_to_world=camera_to_world(view),
             objects=objects,
             timings={
                 "build": t1 - t0,
@@ -312,6 +426,25 @@ class SceneSimulator:
                 "settle_steps": float(steps),
             },
         )
+
+
+def backproject(depth_m: np.ndarray, intr: dict[str, float]) -> np.ndarray:
+    """Depth along the optical axis [H, W] -> camera-frame points [H, W, 3] (OpenCV axes)."""
+    h, w = depth_m.shape
+    v, u = np.mgrid[0:h, 0:w].astype(np.float32)
+    z = depth_m.astype(np.float32)
+    x = (u - intr["cx"]) * z / intr["fx"]
+    y = (v - intr["cy"]) * z / intr["fy"]
+    return np.stack([x, y, z], axis=-1)
+
+
+def camera_to_world(view: list[float]) -> list[list[float]]:
+    """pybullet's view matrix (column-major, OpenGL camera axes) -> camera-to-world 4x4 in
+    OpenCV camera axes (x right, y down, z forward), the frame ``backproject`` points are in."""
+    world_to_gl = np.asarray(view, np.float64).reshape(4, 4).T
+    gl_to_cv = np.diag([1.0, -1.0, -1.0, 1.0])  # flip y and z
+    world_to_cv = gl_to_cv @ world_to_gl
+    return np.linalg.inv(world_to_cv).round(9).tolist()
 
 
 def _import_pybullet() -> Any:
@@ -342,6 +475,64 @@ def _random_colour(
 def _random_quaternion(rng: np.random.Generator) -> list[float]:
     q = rng.standard_normal(4)
     return (q / np.linalg.norm(q)).tolist()
+
+
+def _design_object(rng: np.random.Generator, split: str, domain: Domain) -> dict[str, Any]:
+    """Kind, size, mass, material and look of one object (no pybullet calls: clusters reuse it).
+
+    Sizes are in metres (half extents for boxes, radius and length for cylinders, mesh scale
+    otherwise); the domain's object scale stretches every kind alike.
+    """
+    mats = list(MATERIAL_PROBS)
+    probs = np.array([MATERIAL_PROBS[m] for m in mats])
+    material = mats[int(rng.choice(len(mats), p=probs / probs.sum()))]
+    kinds = list(domain.kinds)
+    kind_probs = np.array([domain.kinds[k] for k in kinds])
+    kind = kinds[int(rng.choice(len(kinds), p=kind_probs / kind_probs.sum()))]
+    scale = rng.uniform(*domain.object_scale)
+    if material == "thin" and kind != "mesh":
+        kind = "flat"  # envelopes, cards, flat-packed items
+    if kind == "box" and material == "plain" and rng.random() < 0.5:
+        material = "textured"  # printed cartons
+    object_id = KIND_OBJECT_ID.get(kind, -1)
+    if kind == "mesh":
+        pool = pool_for_split(split)
+        object_id = int(pool[int(rng.integers(0, len(pool)))])
+        size = BASE_MESH_SCALE * scale * rng.uniform(0.85, 1.15, 3)
+        if material == "thin":
+            size[int(rng.integers(0, 3))] *= rng.uniform(0.08, 0.2)
+        volume = 6e-4 * float(np.prod(size / BASE_MESH_SCALE))
+    elif kind == "box":
+        size = 0.5 * scale * rng.uniform(0.03, 0.1, 3)
+        volume = 8 * float(np.prod(size))
+    elif kind == "flat":
+        size = 0.5 * scale * np.array([rng.uniform(0.05, 0.14), rng.uniform(0.04, 0.1), 0.0])
+        size[2] = rng.uniform(0.0015, 0.005)
+        volume = 8 * float(np.prod(size))
+    elif kind in ("can", "bottle"):
+        radius = scale * rng.uniform(0.018, 0.04)
+        length = scale * rng.uniform(0.05, 0.13 if kind == "can" else 0.16)
+        size = np.array([radius, length])
+        volume = np.pi * radius**2 * length
+    elif kind == "pouch":  # a soft bag: a flattened ellipsoid (the stock sphere has radius 1)
+        size = scale * np.array([rng.uniform(0.03, 0.06), rng.uniform(0.025, 0.05), 0.0])
+        size[2] = scale * rng.uniform(0.008, 0.02)
+        volume = 4.2 * float(np.prod(size))
+    else:  # ring: tape rolls and the like (the stock torus is 1.5 across, 0.5 thick)
+        size = np.full(3, scale * rng.uniform(0.03, 0.05))
+        size[1] *= rng.uniform(0.8, 2.0)
+        volume = 0.8 * float(np.prod(size))
+    rgba, specular, params = _appearance(rng, material)
+    return {
+        "kind": kind,
+        "object_id": object_id,
+        "material": material,
+        "size": [float(v) for v in size],
+        "mass": float(np.clip(400.0 * volume, 0.02, 1.0)),
+        "rgba": rgba,
+        "specular": specular,
+        "params": params,
+    }
 
 
 def _appearance(

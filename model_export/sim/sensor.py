@@ -78,6 +78,7 @@ def compose_rgb(
     rgb: np.ndarray,
     behind_rgb: np.ndarray | None,
     layers: list[ObjectLayer],
+    gain_range: tuple[float, float] = (0.85, 1.15),
 ) -> tuple[np.ndarray, dict[int, np.ndarray]]:
     """Apply material appearance and camera noise to the rendered RGB.
 
@@ -117,7 +118,7 @@ def compose_rgb(
             full[ys, xs] = hl
             highlights[k] = full
         out[ys, xs] = region
-    gain = rng.uniform(0.85, 1.15)
+    gain = rng.uniform(*gain_range)  # exposure
     noise_sigma = rng.uniform(0.5, 3.0) / 255.0
     out = out * gain + rng.normal(0.0, noise_sigma, out.shape).astype(np.float32)
     return np.rint(np.clip(out, 0.0, 1.0) * 255.0).astype(np.uint8), highlights

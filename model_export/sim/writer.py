@@ -27,7 +27,7 @@ import numpy as np
 
 from model_export.sim.pools import SPLITS, check_size, pool_description
 
-FORMAT_VERSION = 1  # bump when a change would make old sidecars inconsistent with new scenes
+FORMAT_VERSION = 2  # bump when a change would make old sidecars inconsistent with new scenes
 PARTS_DIR = ".parts"
 
 
@@ -82,6 +82,9 @@ def encode_objects(objects: list[dict[str, Any]]) -> list[dict[str, Any]]:
                 "category_id": 1,
                 "material": obj["material"],
                 "object_id": int(obj["object_id"]),
+                "kind": obj["kind"],
+                "pose": {k: [round(float(x), 6) for x in v] for k, v in obj["pose"].items()},
+                "visible_centroid_m": [round(float(x), 6) for x in obj["visible_centroid_m"]],
             }
         )
     return anns
@@ -131,6 +134,7 @@ def _render_one(index: int) -> tuple[int, dict[str, float]]:
             "width": _JOB["width"],
             "height": _JOB["height"],
             "intrinsics": res.intrinsics,
+            "camera_to_world": res.camera_to_world,
             "depth_unit_m": 0.001,
         },
         "annotations": encode_objects(res.objects),

@@ -1,0 +1,33 @@
+"""A fixed model exported now gives bit-identical outputs to its export before the refactor."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+pytest.importorskip("torch")
+
+from arch_fixture import REFERENCE, run_onnx, seeded_state_dict
+
+
+@pytest.mark.slow
+def test_export_is_bit_identical_to_the_pre_refactor_reference(tmp_path: Path) -> None:
+    import torch
+
+    from model_export.export import export_onnx
+    from model_export.model import ModelConfig, build_model
+
+    model = build_model(ModelConfig()).eval()
+    shapes = {k: tuple(v.shape) for k, v in model.state_dict().items()}
+    state = seeded_state_dict(shapes)
+    model.load_state_dict({k: torch.from_numpy(v) for k, v in state.items()})
+    path = tmp_path / "fixture.onnx"
+    export_onnx(model, path, ("fused", "rgb", "depth"), "arch-fixture", "0")
+    got = run_onnx(path)
+    reference = np.load(REFERENCE)
+    assert set(got) == set(reference.files)
+    assert sum(len(reference[k]) for k in reference.files if k.endswith("_scores")) > 100
+    for key in reference.files:
+        assert np.array_equal(got[key], reference[key]), key
