@@ -10,6 +10,7 @@ torch = pytest.importorskip("torch")
 
 from model_export.model import ModelConfig, build_model  # noqa: E402
 from model_export.model.fusion import SoftGateFusion  # noqa: E402
+from service.contract import CONDITIONS  # noqa: E402
 
 
 def features(batch: int, channels: list[int], seed: int) -> OrderedDict:
@@ -99,8 +100,6 @@ def test_every_variant_trains_a_step_with_finite_losses(variant: str) -> None:
 def test_passes_sharing_one_extraction_equal_separate_runs(variant: str) -> None:
     """The MC-scored call reuses one backbone run, takes the exact unimodal shortcut and runs
     the heads of all passes as one batch: each pass must equal its own full run."""
-    from model_export.model.mmrnet import PASS_PRESENCE
-
     torch.manual_seed(0)
     model = build_model(ModelConfig(variant=variant, input_height=64, input_width=96)).eval()
     model.roi_heads.score_thresh = 0.0  # keep every detection, so the comparison is not empty
@@ -108,12 +107,12 @@ def test_passes_sharing_one_extraction_equal_separate_runs(variant: str) -> None
     with torch.no_grad():
         both = torch.ones(1, 2)
         passes, _ = model.detect_passes(model.extract(rgb, depth, both), both, (64, 96))
-        assert list(passes) == ["fused", "rgb", "depth"]
-        for name, presence in PASS_PRESENCE.items():
-            separate, _ = model(rgb, depth, torch.tensor([presence]))
+        assert list(passes) == list(CONDITIONS)  # fused, RGB only, depth only
+        for condition in CONDITIONS:
+            separate, _ = model(rgb, depth, torch.tensor([condition.presence]))
             assert len(separate[0]["scores"]) > 0
             for key in ("boxes", "scores", "masks"):
-                assert torch.allclose(passes[name][key], separate[0][key], atol=1e-5), key
+                assert torch.allclose(passes[condition][key], separate[0][key], atol=1e-5), key
 
 
 def test_group_norm_from_channel_means_equals_torchs_group_norm() -> None:

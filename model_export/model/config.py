@@ -1,14 +1,20 @@
-"""Model hyper-parameters: one dataclass, saved in every checkpoint and model card."""
+"""Model hyper-parameters: one dataclass, saved in every checkpoint and model card.
+
+Torch-free, so cards, the study and the CLI read a config without building a model; the
+builder (``builder.py``) turns one into the model's parts.
+"""
 
 from __future__ import annotations
 
 from dataclasses import asdict, dataclass, field
 from typing import Any
 
+from service.contract import MODALITIES, Modality
+
 # rgb / depth: one backbone. concat: UOAIS-style fusion (concat + 1x1 conv per scale).
-# gated: the paper's multi-scale soft-gate (MSG) fusion.
+# gated: the paper's multi-scale soft-gate (MSG) fusion. Each names a fusion factory in
+# ``fusion.FUSIONS``.
 VARIANTS = ("rgb", "depth", "concat", "gated")
-MODALITIES = ("rgb", "depth")
 
 
 @dataclass
@@ -35,12 +41,13 @@ class ModelConfig:
     def __post_init__(self) -> None:
         if self.variant not in VARIANTS:
             raise ValueError(f"unknown variant {self.variant!r}; choose one of {VARIANTS}")
+        # A checkpoint's JSON round trip gives a list; the anchor generator wants a tuple.
         self.anchor_sizes = tuple(self.anchor_sizes)
 
     @property
-    def modalities(self) -> tuple[str, ...]:
-        """The backbones this variant has."""
-        return (self.variant,) if self.variant in MODALITIES else MODALITIES
+    def modalities(self) -> tuple[Modality, ...]:
+        """The backbones this variant has: its one modality, or both for a fused variant."""
+        return (Modality(self.variant),) if self.variant in MODALITIES else MODALITIES
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)

@@ -1,93 +1,74 @@
 """MMRNet: modality backbones -> fusion -> one FPN -> RPN -> box and mask heads.
 
-The forward pass is split so that the three passes of an MC-scored request (fused,
-RGB-only, depth-only) share one computation of each backbone: ``extract`` runs the
-backbones, ``fuse`` applies a modality presence and fuses, ``heads`` runs the FPN, RPN
-and RoI heads on a batch. ``forward`` is one pass (training); ``detect_passes`` is the
-MC-scored call, the passes' heads run as one batch.
+Like torchvision's ``GeneralizedRCNN``, ``MMRNet`` only wires parts it is given: the builder
+(``builder.py``) holds the presets and makes the parts. The forward pass is split so that the
+three passes of an MC-scored request (one per ``Condition``) share one computation of each
+backbone: ``extract`` runs the backbones, ``fuse`` applies a modality presence and fuses,
+``heads`` runs the FPN, RPN and RoI heads on a batch. ``forward`` is one pass (training);
+``detect_passes`` is the MC-scored call, the passes' heads run as one batch. The tensor
+bookkeeping between the parts is pure functions below the class.
 """
 
 from __future__ import annotations
 
 from collections import OrderedDict
+from collections.abc import Iterable
 
 import torch
 from torch import nn
-from torchvision.models.detection.anchor_utils import AnchorGenerator
-from torchvision.models.detection.faster_rcnn import FastRCNNPredictor, TwoMLPHead
 from torchvision.models.detection.image_list import ImageList
-from torchvision.models.detection.mask_rcnn import MaskRCNNHeads, MaskRCNNPredictor
 from torchvision.models.detection.roi_heads import RoIHeads
-from torchvision.models.detection.rpn import RegionProposalNetwork, RPNHead
+from torchvision.models.detection.rpn import RegionProposalNetwork
 from torchvision.ops import FeaturePyramidNetwork
-from torchvision.ops.feature_pyramid_network import LastLevelMaxPool
 
-from model_export.model.backbone import FEATURE_NAMES, ResNetTrunk
-from model_export.model.config import MODALITIES, ModelConfig
-from model_export.model.fusion import ConcatFusion, SingleModality, SoftGateFusion
-from model_export.model.norm import group_norm
-from model_export.model.roi_pool import GatherMergedRoIAlign
-from service.inference.session import PASS_PRESENCE
+from model_export.model.backbone import Features
+from model_export.model.config import ModelConfig
+from model_export.model.fusion import Fusion, GateWeights
+from service.contract import CONDITIONS, MODALITIES, Condition, Modality
 
-Features = OrderedDict[str, torch.Tensor]
 Detections = list[dict[str, torch.Tensor]]
 
-IN_CHANNELS = {"rgb": 3, "depth": 1}
 GATE_SCALE = "1"  # stride 8: the scale whose gate weights leave the model (the gate map)
 
 
 class MMRNet(nn.Module):
-    def __init__(self, config: ModelConfig) -> None:
+    """The model composed from built parts.
+
+    ``backbones``: one trunk per modality, keyed by ``Modality`` value, in the contract's
+    modality order; ``fusion`` takes their features to the FPN's ``in_channels``. ``config``
+    is the preset the parts were built from: forward never reads it, but export, training
+    checkpoints and model cards record it, so it travels with the model. The parts keep the
+    attribute names of the layout before the parts refactor, so checkpoints load unchanged.
+    """
+
+    def __init__(
+        self,
+        backbones: nn.ModuleDict,
+        fusion: Fusion,
+        fpn: FeaturePyramidNetwork,
+        rpn: RegionProposalNetwork,
+        roi_heads: RoIHeads,
+        *,
+        config: ModelConfig,
+    ) -> None:
         super().__init__()
+        if tuple(backbones) != tuple(config.modalities):
+            raise ValueError(
+                f"backbones {list(backbones)} are not the config's {list(config.modalities)}"
+            )
         self.config = config
-        c = config
-        self.backbones = nn.ModuleDict(
-            {m: ResNetTrunk(IN_CHANNELS[m], c.backbone_depth) for m in c.modalities}
-        )
-        trunk_channels = next(iter(self.backbones.values())).out_channels
-        if c.variant == "gated":
-            self.fusion: nn.Module = SoftGateFusion(trunk_channels)
-        elif c.variant == "concat":
-            self.fusion = ConcatFusion(trunk_channels, len(MODALITIES))
-        else:
-            self.fusion = SingleModality(trunk_channels)
-        self.fpn = FeaturePyramidNetwork(
-            self.fusion.out_channels, c.fpn_channels, LastLevelMaxPool(), norm_layer=group_norm
-        )
-        anchors = AnchorGenerator(
-            sizes=tuple((s,) for s in c.anchor_sizes),
-            aspect_ratios=((0.5, 1.0, 2.0),) * len(c.anchor_sizes),
-        )
-        self.rpn = RegionProposalNetwork(
-            anchors,
-            RPNHead(c.fpn_channels, anchors.num_anchors_per_location()[0]),
-            fg_iou_thresh=0.7,
-            bg_iou_thresh=0.3,
-            batch_size_per_image=c.rpn_batch_per_image,
-            positive_fraction=0.5,
-            pre_nms_top_n={"training": c.rpn_pre_nms_train, "testing": c.rpn_pre_nms_test},
-            post_nms_top_n={"training": c.rpn_post_nms_train, "testing": c.rpn_post_nms_test},
-            nms_thresh=0.7,
-        )
-        pool_names = list(FEATURE_NAMES)
-        self.roi_heads = RoIHeads(
-            box_roi_pool=GatherMergedRoIAlign(pool_names, output_size=7, sampling_ratio=2),
-            # No normalisation in the RoI heads: GroupNorm's ONNX decomposition cannot
-            # reshape an empty batch of RoIs, which is what an image without objects gives.
-            box_head=TwoMLPHead(c.fpn_channels * 7 * 7, c.box_head_dim),
-            box_predictor=FastRCNNPredictor(c.box_head_dim, c.num_classes),
-            fg_iou_thresh=0.5,
-            bg_iou_thresh=0.5,
-            batch_size_per_image=c.roi_batch_per_image,
-            positive_fraction=0.25,
-            bbox_reg_weights=None,
-            score_thresh=c.score_threshold,
-            nms_thresh=0.5,
-            detections_per_img=c.detections_per_image,
-            mask_roi_pool=GatherMergedRoIAlign(pool_names, output_size=14, sampling_ratio=2),
-            mask_head=MaskRCNNHeads(c.fpn_channels, [c.fpn_channels] * c.mask_head_layers, 1),
-            mask_predictor=MaskRCNNPredictor(c.fpn_channels, c.fpn_channels, c.num_classes),
-        )
+        self.backbones = backbones
+        self.fusion = fusion
+        self.fpn = fpn
+        self.rpn = rpn
+        self.roi_heads = roi_heads
+        # The columns of a presence [B, 2] (contract order) that belong to the backbones.
+        self.presence_columns = presence_columns(backbones)
+
+    @property
+    def has_gate_map(self) -> bool:
+        """Whether ``detect_passes`` returns a gate map (the ONNX graph's gate output)."""
+        return self.fusion.gated
 
     def extract(
         self, rgb: torch.Tensor, depth: torch.Tensor, presence: torch.Tensor
@@ -96,15 +77,17 @@ class MMRNet(nn.Module):
 
         rgb [B, 3, H, W], depth [B, 1, H, W], presence [B, 2] (rgb, depth) of 0/1.
         """
-        inputs = {"rgb": rgb, "depth": depth}
+        inputs = {Modality.RGB: rgb, Modality.DEPTH: depth}
         return [
-            backbone(inputs[name] * presence[:, MODALITIES.index(name), None, None, None])
-            for name, backbone in self.backbones.items()
+            backbone(inputs[Modality(name)] * presence[:, column, None, None, None])
+            for (name, backbone), column in zip(
+                self.backbones.items(), self.presence_columns, strict=True
+            )
         ]
 
     def fuse(
         self, features: list[Features], presence: torch.Tensor, unimodal: bool = False
-    ) -> tuple[Features, dict[str, torch.Tensor]]:
+    ) -> tuple[Features, GateWeights]:
         """Zero absent modalities' features and fuse them: (fused features, gate weights).
 
         ``unimodal``: the caller knows at most one modality is present (an RGB-only or
@@ -113,13 +96,8 @@ class MMRNet(nn.Module):
         """
         # Zeroing absent features here, not in extract, lets passes with different presence
         # share one extraction: each pass sees exactly what a separate unimodal run would.
-        index = [MODALITIES.index(m) for m in self.config.modalities]
-        present = presence[:, index]
-        features = [
-            OrderedDict((k, v * present[:, i, None, None, None]) for k, v in f.items())
-            for i, f in enumerate(features)
-        ]
-        return self.fusion(features, present, unimodal)
+        present = presence[:, self.presence_columns]
+        return self.fusion(mask_absent(features, present), present, unimodal)
 
     def heads(
         self,
@@ -144,28 +122,29 @@ class MMRNet(nn.Module):
         features: list[Features],
         presence: torch.Tensor,
         image_shape: tuple[int, int],
-        passes: tuple[str, ...] = tuple(PASS_PRESENCE),
+        passes: tuple[str, ...] = CONDITIONS,
     ) -> tuple[dict[str, dict[str, torch.Tensor]], torch.Tensor | None]:
         """The passes of one image (``presence`` [1, 2]) from one extraction.
 
-        Each pass fuses on its own presence (the request's, masked by ``PASS_PRESENCE``);
-        the heads then run once on the passes stacked as a batch, which onnxruntime
-        spreads over its threads far better than one small pass after another. Returns
-        (detections per pass, the fused pass's gate map [2, h, w] at ``GATE_SCALE``, or
-        None without gates).
+        Each pass is a ``Condition``, or for now its ONNX prefix (``fused``, ``rgb``,
+        ``depth``: the names export.py and predict.py pass); the detections are keyed by the
+        names as given. Each pass fuses on its own presence (the request's, masked by the
+        condition's); the heads then run once on the passes stacked as a batch, which
+        onnxruntime spreads over its threads far better than one small pass after another.
+        Returns (detections per pass, the fused pass's gate map [2, h, w] at ``GATE_SCALE``,
+        or None without gates or without a fused pass).
         """
-        fused_per_pass, gate_map = [], None
-        for name in passes:
-            mask = presence.new_tensor(PASS_PRESENCE[name])
-            fused, weights = self.fuse(features, presence * mask, unimodal=name != "fused")
+        fused_per_pass, gates = [], None
+        for condition in map(as_condition, passes):
+            mask = presence.new_tensor(condition.presence)
+            fused, weights = self.fuse(
+                features, presence * mask, unimodal=condition is not Condition.FUSED
+            )
             fused_per_pass.append(fused)
-            if name == "fused" and GATE_SCALE in weights:
-                gate_map = weights[GATE_SCALE][0].mean(dim=1)
-        batch = OrderedDict(
-            (k, torch.cat([f[k] for f in fused_per_pass])) for k in fused_per_pass[0]
-        )
-        detections, _ = self.heads(batch, image_shape)
-        return dict(zip(passes, detections, strict=True)), gate_map
+            if condition is Condition.FUSED:
+                gates = gate_map(weights)
+        detections, _ = self.heads(stack_passes(fused_per_pass), image_shape)
+        return dict(zip(passes, detections, strict=True)), gates
 
     def forward(
         self,
@@ -179,5 +158,38 @@ class MMRNet(nn.Module):
         return self.heads(fused, rgb.shape[-2:], targets)
 
 
-def build_model(config: ModelConfig | None = None) -> MMRNet:
-    return MMRNet(config or ModelConfig())
+# A pass's name: the condition's value, or its ONNX prefix (what callers used before the
+# shared contract; "fused" is both).
+_PASS_NAMES: dict[str, Condition] = {c.onnx_prefix: c for c in CONDITIONS} | {
+    c.value: c for c in CONDITIONS
+}
+
+
+def as_condition(name: str) -> Condition:
+    """The condition a pass name means: a ``Condition`` value or an ONNX output prefix."""
+    if name not in _PASS_NAMES:
+        raise ValueError(f"unknown pass {name!r}; use one of {list(_PASS_NAMES)}")
+    return _PASS_NAMES[name]
+
+
+def presence_columns(modalities: Iterable[str]) -> list[int]:
+    """The column of each modality in a presence [B, 2], which is in the contract's order."""
+    return [MODALITIES.index(Modality(m)) for m in modalities]
+
+
+def mask_absent(features: list[Features], present: torch.Tensor) -> list[Features]:
+    """``features[m]`` times backbone m's presence ``present[:, m]``: zero where absent."""
+    return [
+        OrderedDict((k, v * present[:, i, None, None, None]) for k, v in f.items())
+        for i, f in enumerate(features)
+    ]
+
+
+def stack_passes(fused_per_pass: list[Features]) -> Features:
+    """The passes' fused features as one batch, pass after pass, for one run of the heads."""
+    return OrderedDict((k, torch.cat([f[k] for f in fused_per_pass])) for k in fused_per_pass[0])
+
+
+def gate_map(weights: GateWeights) -> torch.Tensor | None:
+    """The first image's gate weights [2, h, w] at ``GATE_SCALE``, averaged over channels."""
+    return weights[GATE_SCALE][0].mean(dim=1) if GATE_SCALE in weights else None

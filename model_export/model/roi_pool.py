@@ -14,7 +14,20 @@ from torchvision.ops import MultiScaleRoIAlign, roi_align
 from torchvision.ops.poolers import _convert_to_roi_format, _filter_input, _setup_scales
 
 
+def inverse_permutation(position: Tensor) -> Tensor:
+    """The inverse of the permutation ``position`` [N]: ``position[inverse[i]] == i``.
+
+    A scatter of N indices, so putting pooled rows back in RoI order costs one row gather
+    instead of a scatter of every pooled element.
+    """
+    return torch.zeros_like(position).scatter(
+        0, position, torch.arange(position.shape[0], device=position.device)
+    )
+
+
 class GatherMergedRoIAlign(MultiScaleRoIAlign):
+    """``MultiScaleRoIAlign`` (same parameters, same values) with a row-gather level merge."""
+
     def forward(
         self, x: dict[str, Tensor], boxes: list[Tensor], image_shapes: list[tuple[int, int]]
     ) -> Tensor:
@@ -32,9 +45,5 @@ class GatherMergedRoIAlign(MultiScaleRoIAlign):
                 roi_align(feature, rois[in_level], self.output_size, scale, self.sampling_ratio)
             )
             order.append(in_level)
-        position = torch.cat(order)
-        # position[k] is the RoI of pooled row k; its inverse puts row k back at that RoI.
-        inverse = torch.zeros_like(position).scatter(
-            0, position, torch.arange(position.shape[0], device=position.device)
-        )
-        return torch.cat(pooled)[inverse]
+        # torch.cat(order)[k] is the RoI of pooled row k; the inverse puts row k back there.
+        return torch.cat(pooled)[inverse_permutation(torch.cat(order))]
