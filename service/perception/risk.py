@@ -1,0 +1,198 @@
+"""Pick risk: the calibrated probability that a fused detection is bad, from what MC measures.
+
+A detection is *bad* when its best mask IoU with any ground-truth object is below 0.5 (a pick on
+it would grasp the wrong thing or nothing). The risk model combines the evidence the service
+already computes for every fused object (confidence, box and mask MC per modality, how the two
+unimodal passes disagree, mask area and compactness, the image border, image-level S_m) in
+gradient-boosted trees, then maps their output through an isotonic calibration, so that a risk
+of 0.2 means about one in five such detections is bad. It is fitted by ``mmrnet fit-risk``
+(model_export/risk/) and shipped as JSON beside the ONNX: numbers, not pickled code. The same
+feature function serves fitting and serving. numpy only.
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Mapping
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from service.perception.consistency import MCScores
+
+FORMAT = "mmrnet-risk-1"
+FEATURES: tuple[str, ...] = (
+    "score",
+    "mc_box",
+    "mc_mask",
+    "mc_box_rgb",
+    "mc_box_depth",
+    "mc_mask_rgb",
+    "mc_mask_depth",
+    "mc_mask_disagreement",  # |rgb - depth|: one modality sees the object, the other does not
+    "mc_box_disagreement",
+    "log_area_fraction",  # mask area over image area, log10
+    "compactness",  # mask area over box area
+    "touches_border",  # 1 when the box reaches the image edge (a cut-off object)
+    "image_mc_mask",
+    "image_mc_mask_rgb",  # S_m: how well each modality agrees with the fused output overall
+    "image_mc_mask_depth",
+    "objects_in_image",
+)
+BORDER_PX = 2.0
+TREE_ARRAYS = ("feature", "threshold", "left", "right", "value")
+
+
+def risk_features(
+    scores: np.ndarray,
+    boxes: np.ndarray,
+    areas: np.ndarray,
+    mc: MCScores,
+    width: int,
+    height: int,
+) -> np.ndarray:
+    """The ``FEATURES`` of every fused object, float64 [N, len(FEATURES)].
+
+    ``boxes`` xyxy and ``areas`` (mask pixels) at the upload size ``width`` x ``height``; ``mc``
+    the MC scores of these objects (both modalities).
+    """
+    n = len(scores)
+    boxes = np.asarray(boxes, np.float64).reshape(n, 4)
+    box_area = np.clip(boxes[:, 2] - boxes[:, 0], 1.0, None) * np.clip(
+        boxes[:, 3] - boxes[:, 1], 1.0, None
+    )
+    area = np.asarray(areas, np.float64)
+    border = (
+        (boxes[:, 0] <= BORDER_PX)
+        | (boxes[:, 1] <= BORDER_PX)
+        | (boxes[:, 2] >= width - BORDER_PX)
+        | (boxes[:, 3] >= height - BORDER_PX)
+    )
+    box, mask = mc.box, mc.mask
+
+    def image_value(v: float | None) -> np.ndarray:
+        return np.full(n, 0.0 if v is None else v)
+
+    columns = {
+        "score": np.asarray(scores, np.float64),
+        "mc_box": box.object_mc,
+        "mc_mask": mask.object_mc,
+        "mc_box_rgb": box.per_modality["rgb"],
+        "mc_box_depth": box.per_modality["depth"],
+        "mc_mask_rgb": mask.per_modality["rgb"],
+        "mc_mask_depth": mask.per_modality["depth"],
+        "mc_mask_disagreement": np.abs(mask.per_modality["rgb"] - mask.per_modality["depth"]),
+        "mc_box_disagreement": np.abs(box.per_modality["rgb"] - box.per_modality["depth"]),
+        "log_area_fraction": np.log10(np.clip(area, 1.0, None) / float(width * height)),
+        "compactness": np.clip(area / box_area, 0.0, 1.0),
+        "touches_border": border.astype(np.float64),
+        "image_mc_mask": image_value(mask.image_mc),
+        "image_mc_mask_rgb": image_value(mask.modality_mc.get("rgb")),
+        "image_mc_mask_depth": image_value(mask.modality_mc.get("depth")),
+        "objects_in_image": np.full(n, float(n)),
+    }
+    if not n:
+        return np.zeros((0, len(FEATURES)))
+    return np.stack([np.asarray(columns[f], np.float64) for f in FEATURES], axis=1)
+
+
+@dataclass(frozen=True)
+class Tree:
+    """One regression tree in array form (sklearn's ``tree_`` layout; leaves have left = -1)."""
+
+    feature: np.ndarray  # int [nodes]
+    threshold: np.ndarray  # float [nodes]; go left when x[feature] <= threshold
+    left: np.ndarray  # int [nodes]
+    right: np.ndarray  # int [nodes]
+    value: np.ndarray  # float [nodes]
+
+    def predict(self, x: np.ndarray) -> np.ndarray:
+        node = np.zeros(len(x), np.int64)
+        rows = np.arange(len(x))
+        while True:
+            inner = self.left[node] >= 0
+            if not inner.any():
+                return self.value[node]
+            go_left = x[rows, self.feature[node]] <= self.threshold[node]
+            nxt = np.where(go_left, self.left[node], self.right[node])
+            node = np.where(inner, nxt, node)
+
+
+@dataclass(frozen=True)
+class RiskModel:
+    """Boosted trees (log-odds) -> sigmoid -> isotonic calibration, and the operating point."""
+
+    features: tuple[str, ...]
+    init: float
+    learning_rate: float
+    trees: tuple[Tree, ...]
+    calibration_x: np.ndarray  # increasing uncalibrated probabilities
+    calibration_y: np.ndarray  # calibrated probability at each
+    threshold: float  # pick_safe is false at risk >= threshold
+    meta: Mapping[str, Any]
+
+    def raw(self, x: np.ndarray) -> np.ndarray:
+        """Uncalibrated probability of "bad" per row of the feature matrix ``x``."""
+        logit = np.full(len(x), self.init)
+        for tree in self.trees:
+            logit += self.learning_rate * tree.predict(x)
+        return 1.0 / (1.0 + np.exp(-logit))
+
+    def risk(self, x: np.ndarray) -> np.ndarray:
+        """Calibrated probability that each detection is bad, float64 [N]."""
+        if len(x) == 0:
+            return np.zeros(0)
+        return np.interp(self.raw(x), self.calibration_x, self.calibration_y)
+
+    def to_json(self) -> dict[str, Any]:
+        return {
+            "format": FORMAT,
+            "features": list(self.features),
+            "init": self.init,
+            "learning_rate": self.learning_rate,
+            "trees": [
+                {
+                    k: getattr(t, k).tolist()
+                    for k in ("feature", "threshold", "left", "right", "value")
+                }
+                for t in self.trees
+            ],
+            "calibration": {"x": self.calibration_x.tolist(), "y": self.calibration_y.tolist()},
+            "threshold": self.threshold,
+            "meta": dict(self.meta),
+        }
+
+    @classmethod
+    def from_json(cls, data: Mapping[str, Any]) -> RiskModel:
+        if data.get("format") != FORMAT:
+            raise ValueError(f"not a {FORMAT} risk model (format {data.get('format')!r})")
+        if tuple(data["features"]) != FEATURES:
+            raise ValueError(
+                f"risk model features {data['features']} differ from this service's {FEATURES}"
+            )
+        trees = tuple(
+            Tree(
+                feature=np.asarray(t["feature"], np.int64),
+                threshold=np.asarray(t["threshold"], np.float64),
+                left=np.asarray(t["left"], np.int64),
+                right=np.asarray(t["right"], np.int64),
+                value=np.asarray(t["value"], np.float64),
+            )
+            for t in data["trees"]
+        )
+        return cls(
+            features=tuple(data["features"]),
+            init=float(data["init"]),
+            learning_rate=float(data["learning_rate"]),
+            trees=trees,
+            calibration_x=np.asarray(data["calibration"]["x"], np.float64),
+            calibration_y=np.asarray(data["calibration"]["y"], np.float64),
+            threshold=float(data["threshold"]),
+            meta=data.get("meta", {}),
+        )
+
+    @classmethod
+    def load(cls, path: str | Path) -> RiskModel:
+        return cls.from_json(json.loads(Path(path).read_text()))

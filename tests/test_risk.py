@@ -1,0 +1,88 @@
+"""The pick-risk model: sklearn's trees evaluated in numpy, calibration, operating point."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+pytest.importorskip("sklearn")
+
+from model_export.risk.fit import _trees, export_trees, fit_risk, operating_point
+from model_export.risk.metrics import (
+    auroc,
+    bootstrap_auroc_gain,
+    expected_calibration_error,
+    flag_rates,
+)
+from service.perception.consistency import mc_scores
+from service.perception.risk import FEATURES, RiskModel, risk_features
+
+
+def _synthetic(n: int, seed: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Features where bad detections have low MC on one modality; 8 detections per image."""
+    rng = np.random.default_rng(seed)
+    bad = rng.random(n) < 0.3
+    x = rng.random((n, len(FEATURES)))
+    x[:, FEATURES.index("mc_mask_depth")] = np.where(bad, 0.2, 0.8) + 0.25 * rng.standard_normal(n)
+    x[:, FEATURES.index("score")] = np.where(bad, 0.6, 0.8) + 0.2 * rng.standard_normal(n)
+    return x, bad, np.arange(n) // 8
+
+
+def test_numpy_trees_equal_sklearn() -> None:
+    x, bad, _ = _synthetic(600, 0)
+    clf = _trees(x, bad.astype(int), seed=0)
+    init, trees = export_trees(clf)
+    model = RiskModel(FEATURES, init, clf.learning_rate, trees, np.array([0.0, 1.0]),
+                      np.array([0.0, 1.0]), 0.5, {})  # fmt: skip
+    assert np.allclose(model.raw(x), clf.predict_proba(x)[:, 1], atol=1e-12)
+
+
+def test_fit_calibrates_beats_a_single_feature_and_round_trips_json() -> None:
+    x, bad, groups = _synthetic(1600, 1)
+    model, oof = fit_risk(x, bad, groups, catch=0.9, seed=0, meta={"data": "synthetic"})
+    # The operating point flags >= 90% of bad detections on the out-of-fold risks it was set on.
+    assert flag_rates(bad, oof >= model.threshold)["bad_flagged"] >= 0.9
+    test_x, test_bad, test_groups = _synthetic(1600, 2)
+    risk = RiskModel.from_json(json.loads(json.dumps(model.to_json()))).risk(test_x)
+    assert np.array_equal(risk, model.risk(test_x))
+    assert risk.min() >= 0.0 and risk.max() <= 1.0
+    score = test_x[:, FEATURES.index("score")]
+    assert auroc(test_bad, risk) > auroc(test_bad, -score) + 0.05
+    gain, lo, hi = bootstrap_auroc_gain(test_bad, risk, -score, test_groups, rounds=200)
+    assert lo > 0 and lo <= gain <= hi
+    assert expected_calibration_error(test_bad, risk) < 0.08
+
+
+def test_operating_point_flags_the_asked_share_of_bad() -> None:
+    risk = np.array([0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9, 0.95])
+    bad = np.array([0, 0, 1, 0, 1, 1, 1, 1, 1, 1])
+    t = operating_point(risk, bad, catch=0.75)
+    assert flag_rates(bad, risk >= t)["bad_flagged"] >= 0.75
+    # ...and no higher threshold would still do so.
+    higher = risk[risk > t].min()
+    assert flag_rates(bad, risk >= higher)["bad_flagged"] < 0.75
+
+
+def test_features_from_mc() -> None:
+    boxes = np.array([[0, 0, 10, 10], [20, 20, 40, 30]], np.float64)
+    masks = np.zeros((2, 50, 60), bool)
+    masks[0, :10, :10] = True
+    masks[1, 20:30, 20:40] = True
+    mc = mc_scores(boxes, masks, {"rgb": (boxes, masks), "depth": (boxes[:1], masks[:1])})
+    f = risk_features(np.array([0.9, 0.7]), boxes, masks.sum((1, 2)), mc, 60, 50)
+    col = {name: f[:, i] for i, name in enumerate(FEATURES)}
+    assert f.shape == (2, len(FEATURES))
+    assert np.allclose(col["mc_mask_rgb"], 1.0) and np.allclose(col["mc_mask_depth"], [1, 0])
+    assert np.allclose(col["mc_mask_disagreement"], [0, 1])
+    assert np.allclose(col["touches_border"], [1, 0]) and np.allclose(col["compactness"], 1.0)
+    assert np.allclose(col["objects_in_image"], 2)
+
+
+def test_from_json_refuses_other_features() -> None:
+    x, bad, groups = _synthetic(400, 3)
+    data = fit_risk(x, bad, groups, catch=0.9, seed=0, meta={})[0].to_json()
+    data["features"] = data["features"][::-1]
+    with pytest.raises(ValueError, match="features"):
+        RiskModel.from_json(data)
