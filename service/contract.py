@@ -69,6 +69,7 @@ def unimodal(modality: Modality) -> Condition:
     """The condition that sees ``modality`` alone (its pass is what MC compares with fused)."""
     return Condition.RGB_ONLY if modality is Modality.RGB else Condition.DEPTH_ONLY
 
+
 _PRESENCE = {
     Condition.FUSED: (1.0, 1.0),
     Condition.RGB_ONLY: (1.0, 0.0),

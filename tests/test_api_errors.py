@@ -10,6 +10,18 @@ import numpy as np
 import pytest
 from api_helpers import files_of, npy_bytes, png_bytes
 
+from service.api.errors import OverloadedError, ServiceError, UnprocessableInputError, http_status
+from service.contract import Modality
+from service.dataplane.errors import (
+    CorruptInputError,
+    DataplaneError,
+    InputTooLargeError,
+    NoUsableModalityError,
+    UnsupportedFormatError,
+    UnusableInputError,
+)
+from service.perception.sensor_health import Health
+
 
 def assert_error(r, status: int, code: str) -> dict:
     assert r.status_code == status, r.text
@@ -210,3 +222,22 @@ def test_rgb_errors_found_while_decoding_still_come_first(client) -> None:
     corrupt[at : at + 30] = bytes(30)  # the IDAT CRC no longer matches; header and IEND intact
     other_aspect = png_bytes(np.full((40, 40), 800, np.uint16))
     assert_error(post(client, rgb=bytes(corrupt), depth=other_aspect), 400, "rgb_corrupt")
+
+
+@pytest.mark.parametrize(
+    ("error", "status"),
+    [
+        (CorruptInputError("x", code="rgb_corrupt"), 400),
+        (InputTooLargeError("x"), 413),
+        (UnsupportedFormatError("x", code="depth_unsupported_format"), 415),
+        (UnusableInputError("x", code="size_mismatch"), 422),
+        (NoUsableModalityError({Modality.RGB: Health.missing(Modality.RGB)}), 422),
+        (DataplaneError("x"), 400),
+        (UnprocessableInputError("x", code="unknown_field"), 422),
+        (OverloadedError("x", code="queue_full"), 503),
+    ],
+)
+def test_one_table_maps_every_error_to_its_status(
+    error: DataplaneError | ServiceError, status: int
+) -> None:
+    assert http_status(error) == status

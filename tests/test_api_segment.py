@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 from api_helpers import files_of, npy_bytes, png_bytes
 
+from service.dataplane.timing import StageTimer
 from service.perception.consistency import box_consistency, mask_consistency
 from service.perception.masks import decode_rle
 
@@ -230,8 +231,6 @@ def test_overlay_png(client, scene, scene_files) -> None:
 
 
 def test_stage_timer_adds_side_by_side_stages_at_their_slowest() -> None:
-    from service.api.pipeline import StageTimer
-
     main, rgb, depth = StageTimer(), StageTimer(), StageTimer()
     main.times = {"decode": 0.001}  # the RGB header, read before the chains start
     rgb.times = {"decode": 0.006, "health": 0.0002, "preprocess": 0.001}

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import re
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import cv2
@@ -64,8 +65,6 @@ def test_latency_slo_is_a_bucket_edge(make_client) -> None:
 
 
 def test_opencv_threads_are_set_from_the_settings(make_client) -> None:
-    import cv2
-
     make_client(opencv_threads=3)  # process-wide; the lifespan restores it at shutdown
     assert cv2.getNumThreads() == 3
 
@@ -106,8 +105,6 @@ def test_full_queue_answers_503_fast(make_client, scene_files) -> None:
 
 
 def test_concurrent_burst_gets_served_or_503(make_client, scene_files) -> None:
-    from concurrent.futures import ThreadPoolExecutor
-
     c = make_client(max_concurrency=1, max_queue=0)
     with ThreadPoolExecutor(6) as pool:
         codes = list(

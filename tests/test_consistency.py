@@ -4,7 +4,9 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from pycocotools import mask as mask_utils
 
+from service.dataplane.rle import crop_to_rle, masks_to_rles
 from service.perception.consistency import (
     average_matched_iou,
     box_consistency,
@@ -14,7 +16,7 @@ from service.perception.consistency import (
     mc_scores,
     miou,
 )
-from service.perception.masks import decode_rle, encode_rle
+from service.perception.masks import decode_rle, encode_rle, paste_masks
 
 H, W = 40, 40
 FUSED = np.array([[0, 0, 10, 10], [20, 20, 30, 30]], np.float32)
@@ -119,10 +121,6 @@ def test_rle_round_trip() -> None:
 
 def test_crop_rle_equals_full_frame_rle() -> None:
     """The service's crop-wise RLE encodes the same masks as pasting full frames."""
-    from service.api.rle import crop_to_rle, masks_to_rles
-    from service.perception.consistency import mask_iou
-    from service.perception.masks import paste_masks
-
     rng = np.random.default_rng(1)
     n = 30
     x0, y0 = rng.uniform(-20, 300, n), rng.uniform(-20, 220, n)
@@ -151,10 +149,6 @@ def test_crop_rle_equals_full_frame_rle() -> None:
 
 def test_crop_rle_is_pycocotools_own_encoding_of_the_full_frame() -> None:
     """Byte for byte, including crops of full height (runs crossing columns) and at edges."""
-    from pycocotools import mask as mask_utils
-
-    from service.api.rle import crop_to_rle
-
     rng = np.random.default_rng(2)
     h, w = 12, 9
     for top, left, ch, cw in [

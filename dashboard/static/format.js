@@ -26,7 +26,9 @@ export function fmtTime(seconds) {
   return new Date(seconds * 1000).toLocaleTimeString([], { hour12: false });
 }
 
-export const MODE_LABEL = { fused: "fused", rgb_only: "RGB-only", depth_only: "depth-only" };
+// Keys: the request's `mode`, a condition of the model contract (service/contract.py:
+// fused, rgb_only, depth_only); labels: the words of its Condition.label, shortened.
+export const MODE_LABEL = { fused: "fused", rgb_only: "RGB only", depth_only: "depth only" };
 
 // The paper's colour convention, also used by the overlays: fused red, RGB yellow, depth green.
 export const MODE_COLOR = { fused: "#e0393e", rgb_only: "#e5b300", depth_only: "#2e9e4f" };

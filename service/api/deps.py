@@ -9,7 +9,7 @@ from fastapi import Depends, Request
 
 from service.api.errors import NotReadyError, UnauthorizedError
 from service.api.state import AppState
-from service.inference.session import OnnxModel
+from service.dataplane.model import SegmentationModel
 from service.settings import Settings
 
 
@@ -27,7 +27,7 @@ def get_settings(state: StateDep) -> Settings:
 SettingsDep = Annotated[Settings, Depends(get_settings)]
 
 
-def require_model(state: StateDep) -> OnnxModel:
+def require_model(state: StateDep) -> SegmentationModel:
     """The loaded, warmed model, or 503 ``model_not_ready``."""
     if not state.ready or state.model is None:
         raise NotReadyError(
@@ -37,7 +37,7 @@ def require_model(state: StateDep) -> OnnxModel:
     return state.model
 
 
-ModelDep = Annotated[OnnxModel, Depends(require_model)]
+ModelDep = Annotated[SegmentationModel, Depends(require_model)]
 
 
 def require_api_key(request: Request, settings: SettingsDep) -> None:

@@ -1,7 +1,9 @@
-"""One error hierarchy for the service, mapped to HTTP once (see ``install_error_handlers``).
+"""The service's errors mapped to HTTP once: one status table (``HTTP_STATUS``), one handler each.
 
-Every error answers ``{"error": {"code": ..., "message": ...}}``; ``code`` is a stable,
-machine-readable name of the problem and ``message`` says what exactly was wrong.
+The HTTP layer's own errors (``ServiceError``: auth, forms, limits, readiness) and the
+dataplane's (``service.dataplane.errors``: bad uploads, no usable modality) all answer
+``{"error": {"code": ..., "message": ...}}``; ``code`` is a stable, machine-readable name of the
+problem and ``message`` says what exactly was wrong.
 """
 
 from __future__ import annotations
@@ -13,13 +15,21 @@ from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
+from service.dataplane.errors import (
+    CorruptInputError,
+    DataplaneError,
+    InputError,
+    InputTooLargeError,
+    UnsupportedFormatError,
+    UnusableInputError,
+)
+
 log = logging.getLogger("mmrnet.api")
 
 
 class ServiceError(Exception):
-    """Base of every error the service reports to a client."""
+    """Base of the errors the HTTP layer itself reports: auth, forms, limits, readiness."""
 
-    status_code: int = 400
     code: str = "bad_request"
 
     def __init__(
@@ -33,62 +43,80 @@ class ServiceError(Exception):
 
 
 class BadInputError(ServiceError):
-    """The upload is damaged: truncated, undecodable."""
+    """The request is damaged: a malformed multipart body, an empty part."""
 
-    status_code = 400
     code = "bad_input"
 
 
 class UnauthorizedError(ServiceError):
-    status_code = 401
     code = "unauthorized"
 
 
 class NotFoundError(ServiceError):
-    status_code = 404
     code = "not_found"
 
 
 class PayloadTooLargeError(ServiceError):
-    """Too many bytes or too many pixels (decompression bombs)."""
+    """Too many bytes in the body."""
 
-    status_code = 413
     code = "payload_too_large"
 
 
 class UnsupportedMediaError(ServiceError):
-    """Not an image of a supported format."""
+    """Not a multipart form."""
 
-    status_code = 415
     code = "unsupported_media_type"
 
 
 class UnprocessableInputError(ServiceError):
-    """A well-formed upload the service cannot use: bit depth, sizes, NaN depth, fields."""
+    """A well-formed request the service cannot use: unknown, repeated or invalid fields."""
 
-    status_code = 422
     code = "unprocessable_input"
 
 
 class OverloadedError(ServiceError):
     """The bounded queue is full: retry later."""
 
-    status_code = 503
     code = "overloaded"
 
 
 class NotReadyError(ServiceError):
     """The model is not loaded (missing or corrupt file) or not warmed yet."""
 
-    status_code = 503
     code = "model_not_ready"
 
 
 class RequestTimeoutError(ServiceError):
     """The request ran past the per-request time limit."""
 
-    status_code = 504
     code = "timeout"
+
+
+# The one table from error classes to HTTP status: the HTTP layer's own errors and the
+# dataplane's (domain) errors. The most specific class of an error decides.
+HTTP_STATUS: dict[type[Exception], int] = {
+    ServiceError: 400,
+    BadInputError: 400,
+    UnauthorizedError: 401,
+    NotFoundError: 404,
+    PayloadTooLargeError: 413,
+    UnsupportedMediaError: 415,
+    UnprocessableInputError: 422,
+    OverloadedError: 503,
+    NotReadyError: 503,
+    RequestTimeoutError: 504,
+    DataplaneError: 400,
+    InputError: 400,
+    CorruptInputError: 400,
+    InputTooLargeError: 413,
+    UnsupportedFormatError: 415,
+    UnusableInputError: 422,  # NoUsableModalityError too
+}
+
+
+def http_status(exc: ServiceError | DataplaneError) -> int:
+    """The status code of ``exc`` from ``HTTP_STATUS`` (its most specific listed class)."""
+    return next(HTTP_STATUS[c] for c in type(exc).__mro__ if c in HTTP_STATUS)
 
 
 def error_body(code: str, message: str) -> dict[str, dict[str, str]]:
@@ -101,8 +129,12 @@ def install_error_handlers(app: FastAPI) -> None:
     @app.exception_handler(ServiceError)
     async def _service_error(_: Request, exc: ServiceError) -> JSONResponse:
         return JSONResponse(
-            error_body(exc.code, exc.message), status_code=exc.status_code, headers=exc.headers
+            error_body(exc.code, exc.message), status_code=http_status(exc), headers=exc.headers
         )
+
+    @app.exception_handler(DataplaneError)
+    async def _dataplane_error(_: Request, exc: DataplaneError) -> JSONResponse:
+        return JSONResponse(error_body(exc.code, exc.message), status_code=http_status(exc))
 
     @app.exception_handler(RequestValidationError)
     async def _validation_error(_: Request, exc: RequestValidationError) -> JSONResponse:

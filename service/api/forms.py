@@ -18,10 +18,11 @@ from service.api.errors import (
     UnprocessableInputError,
     UnsupportedMediaError,
 )
-from service.api.pipeline import SegmentParams
+from service.contract import MODALITIES, Modality
+from service.dataplane.result import SegmentParams
 from service.settings import Settings
 
-FILE_FIELDS = ("rgb", "depth")
+FILE_FIELDS: tuple[str, ...] = tuple(m.value for m in MODALITIES)  # "rgb", "depth"
 VALUE_FIELDS = (
     "score_threshold",
     "mc_threshold",
@@ -127,7 +128,7 @@ async def parse_segment_form(
             if not data:
                 raise BadInputError(f"{name}: the uploaded file is empty", code=f"{name}_empty")
             files[name] = data
-        if files["rgb"] is None and files["depth"] is None:
+        if all(files[name] is None for name in FILE_FIELDS):
             raise UnprocessableInputError(
                 "neither rgb nor depth was uploaded; send at least one", code="no_modality"
             )
@@ -171,4 +172,4 @@ async def parse_segment_form(
         ),
         include_unimodal=flag in _TRUE,
     )
-    return SegmentForm(files["rgb"], files["depth"], params)
+    return SegmentForm(files[Modality.RGB], files[Modality.DEPTH], params)

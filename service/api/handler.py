@@ -1,4 +1,4 @@
-"""Orchestration of one segment request: admission, form, pipeline in the pool, bookkeeping."""
+"""Orchestration of one segment request: admission, form, dataplane in the pool, bookkeeping."""
 
 from __future__ import annotations
 
@@ -10,17 +10,29 @@ from typing import TypeVar
 
 from fastapi import Request
 
-from service.api.errors import OverloadedError, ServiceError
+from service.api.errors import OverloadedError
 from service.api.forms import parse_segment_form
-from service.api.pipeline import Detections, SegmentResult, run_segment
 from service.api.state import AppState
-from service.api.window import WindowEntry, health_view, thresholds_view
+from service.dataplane.errors import NoUsableModalityError
+from service.dataplane.model import SegmentationModel
+from service.dataplane.result import SegmentParams, SegmentResult
+from service.dataplane.segment import run_segment
+from service.dataplane.window import WindowEntry
+from service.settings import Settings
 
 T = TypeVar("T")
 
 
-def _job(render: Callable[[SegmentResult], T], *args: object) -> tuple[SegmentResult, T]:
-    result = run_segment(*args)  # type: ignore[arg-type]
+def _job(
+    render: Callable[[SegmentResult], T],
+    model: SegmentationModel,
+    settings: Settings,
+    params: SegmentParams,
+    rgb: bytes | None,
+    depth: bytes | None,
+    request_id: str,
+) -> tuple[SegmentResult, T]:
+    result = run_segment(model, settings, params, rgb, depth, request_id)
     t0 = time.perf_counter()
     payload = render(result)
     result.timings["encode"] = time.perf_counter() - t0
@@ -34,7 +46,7 @@ async def handle_segment(
     endpoint: str,
     render: Callable[[SegmentResult], T],
 ) -> tuple[SegmentResult, T, float]:
-    """Run the pipeline and ``render`` (JSON view or PNG) in the pool.
+    """Run the dataplane and ``render`` (the JSON body or the PNG) in the pool.
 
     Returns the result, the rendered payload and the request's wall time in seconds.
     """
@@ -56,11 +68,8 @@ async def handle_segment(
         handed_over = True
         job = partial(_job, render, model, settings, form.params, form.rgb, form.depth, request_id)
         result, payload = await state.limiter.run(job, deadline)
-    except ServiceError as exc:
-        health = getattr(exc, "health", None)
-        for modality, h in (health or {}).items():
-            if not h.ok:
-                state.metrics.modality_unavailable.labels(modality, h.reason).inc()
+    except NoUsableModalityError as exc:
+        state.metrics.observe_unavailable(exc.health)
         raise
     finally:
         if not handed_over:
@@ -69,56 +78,3 @@ async def handle_segment(
     state.metrics.observe_segment(result)
     state.window.add(WindowEntry(result, endpoint, time.time(), elapsed))
     return result, payload, elapsed
-
-
-def _detection_view(d: Detections) -> list[dict]:
-    return [
-        {
-            "id": k,
-            "score": float(d.scores[k]),
-            "box": [round(float(v), 2) for v in d.boxes[k]],
-            "area": int(d.areas[k]),
-            "mask": d.rles[k],
-        }
-        for k in range(len(d))
-    ]
-
-
-def segment_view(result: SegmentResult) -> dict:
-    """The JSON body of ``POST /v1/segment`` (``timings_ms`` is added once the total is known)."""
-    thresholds = thresholds_view(result)
-    thresholds["depth_scale"] = result.params.depth_scale
-    body = {
-        "request_id": result.request_id,
-        "model": {
-            "name": result.model.name,
-            "version": result.model.version,
-            "variant": result.model.variant,
-        },
-        "image": {"width": result.width, "height": result.height},
-        "mode": result.mode,
-        "health": health_view(result, detail=True),
-        "thresholds": thresholds,
-        "image_mc": result.image_mc(detail=True),
-        "n_objects": len(result.objects),
-        "n_unsafe": result.n_unsafe,
-        "objects": [
-            {
-                "id": o.id,
-                "score": o.score,
-                "box": o.box,
-                "area": o.area,
-                "mask": o.rle,
-                "mc": o.mc,
-                "pick_safe": o.pick_safe,
-                "reasons": o.reasons,
-            }
-            for o in result.objects
-        ],
-        "unimodal": (
-            {m: _detection_view(d) for m, d in result.unimodal.items()}
-            if result.params.include_unimodal
-            else None
-        ),
-    }
-    return body

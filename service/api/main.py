@@ -24,7 +24,7 @@ from service.api.limiter import Limiter
 from service.api.metrics import Metrics
 from service.api.routes import dashboard, health, metrics, model, requests, segment
 from service.api.state import AppState
-from service.api.window import RequestWindow
+from service.dataplane.window import RequestWindow
 from service.inference.session import ModelLoadError, OnnxModel
 from service.settings import Settings, get_settings
 

@@ -8,6 +8,7 @@ Run one uvicorn worker per container and scale with replicas (the default). With
 from __future__ import annotations
 
 import os
+from collections.abc import Mapping
 
 from prometheus_client import (
     CONTENT_TYPE_LATEST,
@@ -17,6 +18,12 @@ from prometheus_client import (
     Histogram,
     generate_latest,
 )
+from prometheus_client.multiprocess import MultiProcessCollector
+
+from service.contract import Modality
+from service.dataplane.result import SegmentResult
+from service.dataplane.safety import primary_reason
+from service.perception.sensor_health import Health
 
 LATENCY_BUCKETS = (0.005, 0.01, 0.025, 0.05, 0.1, 0.15, 0.2, 0.3, 0.5, 0.75, 1.0, 2.0, 5.0, 10.0)
 MC_BUCKETS = (0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9, 0.95, 1.0)
@@ -105,32 +112,31 @@ class Metrics:
     def render(self) -> tuple[bytes, str]:
         """The exposition text and its content type."""
         if self.multiprocess:
-            from prometheus_client import multiprocess
-
             reg = CollectorRegistry()
-            multiprocess.MultiProcessCollector(reg)
+            MultiProcessCollector(reg)
             return generate_latest(reg), CONTENT_TYPE_LATEST
         return generate_latest(self.registry), CONTENT_TYPE_LATEST
 
-    def observe_segment(self, result) -> None:
-        """Record one completed segment request."""
-        from service.api.pipeline import REASON_ORDER
+    def observe_unavailable(self, health: Mapping[Modality, Health]) -> None:
+        """Count each modality that is missing or failed its checks, by reason."""
+        for modality, h in health.items():
+            if not h.ok:
+                self.modality_unavailable.labels(modality.value, h.reason).inc()
 
+    def observe_segment(self, result: SegmentResult) -> None:
+        """Record one completed segment request."""
         for stage, seconds in result.timings.items():
             self.stage_duration.labels(stage).observe(seconds)
-        self.segment_mode.labels(result.mode).inc()
-        self.objects.labels(result.mode).inc(len(result.objects))
-        for modality, h in result.health.items():
-            if not h.ok:
-                self.modality_unavailable.labels(modality, h.reason).inc()
+        self.segment_mode.labels(result.mode.value).inc()
+        self.objects.labels(result.mode.value).inc(len(result.objects))
+        self.observe_unavailable(result.health)
         for obj in result.objects:
             if obj.reasons:
-                primary = min(obj.reasons, key=lambda r: REASON_ORDER.index(r))
-                self.unsafe_objects.labels(primary).inc()
+                self.unsafe_objects.labels(primary_reason(obj.reasons)).inc()
             if obj.mc is not None:
-                self.object_mc.labels("box").observe(obj.mc["box"])
-                self.object_mc.labels("mask").observe(obj.mc["mask"])
-        image = result.image_mc()
-        if image is not None:
-            self.image_mc.labels("box").observe(image["box"])
-            self.image_mc.labels("mask").observe(image["mask"])
+                self.object_mc.labels("box").observe(obj.mc.box)
+                self.object_mc.labels("mask").observe(obj.mc.mask)
+        mc = result.mc
+        if mc is not None and mc.box.image_mc is not None and mc.mask.image_mc is not None:
+            self.image_mc.labels("box").observe(mc.box.image_mc)
+            self.image_mc.labels("mask").observe(mc.mask.image_mc)

@@ -1,10 +1,30 @@
-"""Response shapes of the JSON endpoints (they also document the API in /docs)."""
+"""Response shapes of the JSON endpoints, built from dataplane results (they also document the
+API in /docs)."""
 
 from __future__ import annotations
 
-from typing import Literal
+from collections.abc import Mapping
+from datetime import UTC, datetime
+from typing import Any, Self
 
 from pydantic import BaseModel
+
+from service.contract import Condition, Modality
+from service.dataplane import postprocess
+from service.dataplane.result import ObjectResult, SegmentParams, SegmentResult
+from service.dataplane.safety import DegradedPolicy
+from service.dataplane.window import WindowEntry
+from service.inference.session import ModelInfo
+from service.perception.consistency import MCScores
+from service.perception.sensor_health import Health, Status
+from service.settings import Settings
+
+
+def timings_ms(timings: Mapping[str, float], total_s: float) -> dict[str, float]:
+    """Stage times (seconds) in milliseconds, plus the request's ``total``."""
+    out = {k: round(v * 1000, 2) for k, v in timings.items()}
+    out["total"] = round(total_s * 1000, 2)
+    return out
 
 
 class ErrorDetail(BaseModel):
@@ -21,24 +41,59 @@ class RLE(BaseModel):
     counts: str  # COCO compressed RLE
 
 
-class ModalityHealth(BaseModel):
-    status: Literal["ok", "missing", "failed"]
+class HealthSummary(BaseModel):
+    status: Status
     reason: str | None = None
+
+
+class ModalityHealth(HealthSummary):
     detail: str | None = None
+
+    @classmethod
+    def of(cls, health: Mapping[Modality, Health]) -> dict[Modality, ModalityHealth]:
+        return {
+            m: cls(status=h.status, reason=h.reason, detail=h.detail) for m, h in health.items()
+        }
 
 
 class ObjectMC(BaseModel):
     box: float
     mask: float
-    box_per_modality: dict[str, float]
-    mask_per_modality: dict[str, float]
+    box_per_modality: dict[Modality, float]
+    mask_per_modality: dict[Modality, float]
+
+    @classmethod
+    def of(cls, mc: postprocess.ObjectMC | None) -> Self | None:
+        if mc is None:
+            return None
+        return cls(
+            box=mc.box,
+            mask=mc.mask,
+            box_per_modality=mc.box_per_modality,
+            mask_per_modality=mc.mask_per_modality,
+        )
 
 
-class ImageMC(BaseModel):
+class ImageMCSummary(BaseModel):
     box: float
     mask: float
-    box_per_modality: dict[str, float | None]
-    mask_per_modality: dict[str, float | None]
+
+
+class ImageMC(ImageMCSummary):
+    box_per_modality: dict[Modality, float | None]
+    mask_per_modality: dict[Modality, float | None]
+
+    @classmethod
+    def of(cls, mc: MCScores | None) -> Self | None:
+        """None outside fused mode and when the fused pass found no object."""
+        if mc is None or mc.box.image_mc is None or mc.mask.image_mc is None:
+            return None
+        return cls(
+            box=mc.box.image_mc,
+            mask=mc.mask.image_mc,
+            box_per_modality={Modality(m): v for m, v in mc.box.modality_mc.items()},
+            mask_per_modality={Modality(m): v for m, v in mc.mask.modality_mc.items()},
+        )
 
 
 class SegmentObject(BaseModel):
@@ -51,6 +106,19 @@ class SegmentObject(BaseModel):
     pick_safe: bool
     reasons: list[str]
 
+    @classmethod
+    def of(cls, o: ObjectResult) -> Self:
+        return cls(
+            id=o.id,
+            score=o.score,
+            box=o.box,
+            area=o.area,
+            mask=RLE.model_validate(o.rle),
+            mc=ObjectMC.of(o.mc),
+            pick_safe=o.pick_safe,
+            reasons=o.reasons,
+        )
+
 
 class Detection(BaseModel):
     id: int
@@ -59,11 +127,28 @@ class Detection(BaseModel):
     area: int
     mask: RLE
 
+    @classmethod
+    def all_of(cls, d: postprocess.Detections) -> list[Self]:
+        return [
+            cls(
+                id=k,
+                score=float(d.scores[k]),
+                box=[round(float(v), 2) for v in d.boxes[k]],
+                area=int(d.areas[k]),
+                mask=RLE.model_validate(d.rles[k]),
+            )
+            for k in range(len(d))
+        ]
+
 
 class ModelRef(BaseModel):
     name: str
     version: str
     variant: str
+
+    @classmethod
+    def of(cls, info: ModelInfo) -> Self:
+        return cls(name=info.name, version=info.version, variant=info.variant)
 
 
 class ImageSize(BaseModel):
@@ -71,11 +156,23 @@ class ImageSize(BaseModel):
     height: int
 
 
-class Thresholds(BaseModel):
+class PickThresholds(BaseModel):
     score: float
     mc_mask: float
     mc_box: float
-    degraded_policy: str
+    degraded_policy: DegradedPolicy
+
+    @classmethod
+    def of(cls, params: SegmentParams, degraded_policy: DegradedPolicy) -> Self:
+        return cls(
+            score=params.score_threshold,
+            mc_mask=params.mc_mask_threshold,
+            mc_box=params.mc_box_threshold,
+            degraded_policy=degraded_policy,
+        )
+
+
+class Thresholds(PickThresholds):
     depth_scale: float | None
 
 
@@ -83,15 +180,41 @@ class SegmentResponse(BaseModel):
     request_id: str
     model: ModelRef
     image: ImageSize
-    mode: Literal["fused", "rgb_only", "depth_only"]
-    health: dict[str, ModalityHealth]
+    mode: Condition
+    health: dict[Modality, ModalityHealth]
     thresholds: Thresholds
     image_mc: ImageMC | None
     n_objects: int
     n_unsafe: int
     objects: list[SegmentObject]
-    unimodal: dict[str, list[Detection]] | None = None  # with include_unimodal=true
+    unimodal: dict[Modality, list[Detection]] | None = None  # with include_unimodal=true
     timings_ms: dict[str, float]
+
+    @classmethod
+    def from_result(cls, result: SegmentResult, total_s: float | None = None) -> Self:
+        """The body of ``POST /v1/segment``. ``timings_ms`` gets its ``total`` from ``total_s``;
+        without it (the body is built before the request's wall time is known) it stays empty
+        until the route sets it."""
+        r, p = result, result.params
+        pick = PickThresholds.of(p, r.degraded_policy)
+        return cls(
+            request_id=r.request_id,
+            model=ModelRef.of(r.model),
+            image=ImageSize(width=r.width, height=r.height),
+            mode=r.mode,
+            health=ModalityHealth.of(r.health),
+            thresholds=Thresholds(**pick.model_dump(), depth_scale=p.depth_scale),
+            image_mc=ImageMC.of(r.mc),
+            n_objects=len(r.objects),
+            n_unsafe=r.n_unsafe,
+            objects=[SegmentObject.of(o) for o in r.objects],
+            unimodal=(
+                {m: Detection.all_of(d) for m, d in r.unimodal.items()}
+                if p.include_unimodal
+                else None
+            ),
+            timings_ms=timings_ms(r.timings, total_s) if total_s is not None else {},
+        )
 
 
 class ModelResponse(BaseModel):
@@ -106,3 +229,125 @@ class ModelResponse(BaseModel):
     outputs: dict[str, list[int | str | None]]
     thresholds: Thresholds
     ready: bool
+
+    @classmethod
+    def of(cls, info: ModelInfo, s: Settings, ready: bool) -> Self:
+        """What is loaded and the default thresholds in force."""
+        return cls(
+            name=info.name,
+            version=info.version,
+            variant=info.variant,
+            path=info.path,
+            input_height=info.input_height,
+            input_width=info.input_width,
+            mask_size=info.mask_size,
+            inputs=info.inputs,
+            outputs=info.outputs,
+            thresholds=Thresholds(
+                score=s.score_threshold if s.score_threshold is not None else info.score_threshold,
+                mc_mask=s.mc_mask_threshold,
+                mc_box=s.mc_box_threshold,
+                degraded_policy=s.degraded_policy,
+                depth_scale=None,
+            ),
+            ready=ready,
+        )
+
+
+# --- the dashboard's request window (docs/api.md: stable shapes, fields only added) ---------
+
+
+class RequestSummary(BaseModel):
+    id: str
+    time: str  # ISO 8601, UTC, milliseconds
+    timestamp: float
+    endpoint: str
+    mode: Condition
+    image: ImageSize
+    image_mc: ImageMCSummary | None
+    n_objects: int
+    n_unsafe: int
+    health: dict[Modality, HealthSummary]
+    latency_ms: float
+
+    @classmethod
+    def fields_of(cls, e: WindowEntry) -> dict[str, Any]:
+        """The summary fields of ``e`` (shared with the detail view)."""
+        r = e.result
+        image_mc = ImageMC.of(r.mc)
+        return {
+            "id": r.request_id,
+            "time": datetime.fromtimestamp(e.timestamp, UTC)
+            .isoformat(timespec="milliseconds")
+            .replace("+00:00", "Z"),
+            "timestamp": round(e.timestamp, 3),
+            "endpoint": e.endpoint,
+            "mode": r.mode,
+            "image": ImageSize(width=r.width, height=r.height),
+            "image_mc": (
+                ImageMCSummary(box=image_mc.box, mask=image_mc.mask) if image_mc else None
+            ),
+            "n_objects": len(r.objects),
+            "n_unsafe": r.n_unsafe,
+            "health": {
+                m: HealthSummary(status=h.status, reason=h.reason) for m, h in r.health.items()
+            },
+            "latency_ms": round(e.latency_s * 1000, 1),
+        }
+
+    @classmethod
+    def from_entry(cls, e: WindowEntry) -> Self:
+        return cls(**cls.fields_of(e))
+
+
+class RequestList(BaseModel):
+    window_size: int
+    count: int
+    requests: list[RequestSummary]
+
+
+class RequestObject(BaseModel):
+    id: int
+    score: float
+    box: list[float]
+    area: int
+    mc: ObjectMC | None
+    pick_safe: bool
+    reasons: list[str]
+
+
+class RequestDetail(RequestSummary):
+    image_mc: ImageMC | None
+    health: dict[Modality, ModalityHealth]
+    model: ModelRef
+    thresholds: PickThresholds
+    timings_ms: dict[str, float]
+    objects: list[RequestObject]  # masks are not repeated: see the overlay
+    gate_weights: list[list[list[float]]] | None  # [2][h][w], 3 decimals
+
+    @classmethod
+    def from_entry(cls, e: WindowEntry) -> Self:
+        r = e.result
+        return cls(
+            **{
+                **cls.fields_of(e),
+                "image_mc": ImageMC.of(r.mc),
+                "health": ModalityHealth.of(r.health),
+            },
+            model=ModelRef.of(r.model),
+            thresholds=PickThresholds.of(r.params, r.degraded_policy),
+            timings_ms=timings_ms(r.timings, e.latency_s),
+            objects=[
+                RequestObject(
+                    id=o.id,
+                    score=round(o.score, 4),
+                    box=o.box,
+                    area=o.area,
+                    mc=ObjectMC.of(o.mc),
+                    pick_safe=o.pick_safe,
+                    reasons=o.reasons,
+                )
+                for o in r.objects
+            ],
+            gate_weights=(r.gate_weights.round(3).tolist() if r.gate_weights is not None else None),
+        )

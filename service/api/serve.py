@@ -6,9 +6,12 @@ Command-line options override the ``MMRNET_*`` environment settings.
 from __future__ import annotations
 
 import argparse
+import logging
 import os
 import sys
 import tempfile
+
+from service.settings import Settings
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -35,11 +38,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    import logging
-
+    # Lazy: the `mmrnet` CLI imports every subcommand's module to build its help, and
+    # `mmrnet sim/train/...` need not pay for the HTTP server's import (~80 ms).
     import uvicorn
-
-    from service.settings import Settings
 
     overrides = {
         k: v

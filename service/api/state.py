@@ -6,8 +6,8 @@ from dataclasses import dataclass
 
 from service.api.limiter import Limiter
 from service.api.metrics import Metrics
-from service.api.window import RequestWindow
-from service.inference.session import OnnxModel
+from service.dataplane.model import SegmentationModel
+from service.dataplane.window import RequestWindow
 from service.settings import Settings
 
 
@@ -17,6 +17,6 @@ class AppState:
     metrics: Metrics
     limiter: Limiter
     window: RequestWindow
-    model: OnnxModel | None = None
+    model: SegmentationModel | None = None
     ready: bool = False  # loaded and warmed
     load_error: str | None = None

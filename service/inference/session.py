@@ -1,25 +1,35 @@
 """onnxruntime wrapper that follows the ONNX contract (docs/contracts.md, section 3).
 
 One ``run`` call feeds ``rgb``, ``depth`` and ``presence`` and returns the fused, RGB-only and
-depth-only passes together (the model shares the backbone computation between them).
+depth-only passes together (the model shares the backbone computation between them). Tensor
+names and conditions come from ``service.contract``.
 """
 
 from __future__ import annotations
 
 import logging
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-log = logging.getLogger("mmrnet.inference")
+from service.contract import (
+    CONDITIONS,
+    GATE_OUTPUT,
+    INPUT_NAMES,
+    Condition,
+    output_name,
+    output_names,
+)
 
-# The passes of an MC-scored call, as masks on the request's presence of (rgb, depth).
-PASS_PRESENCE = {"fused": (1.0, 1.0), "rgb": (1.0, 0.0), "depth": (0.0, 1.0)}
+log = logging.getLogger("mmrnet.inference")
+RGB_INPUT, DEPTH_INPUT, PRESENCE_INPUT = INPUT_NAMES
+
+# TODO(vocabulary): model_export moves to service.contract (Condition.presence, CONDITIONS).
+PASS_PRESENCE = {c.onnx_prefix: c.presence for c in CONDITIONS}
 PASSES = tuple(PASS_PRESENCE)
-INPUT_NAMES = ("rgb", "depth", "presence")
-OUTPUT_NAMES = tuple(f"{p}_{k}" for p in PASSES for k in ("boxes", "scores", "masks"))
 
 
 class ModelLoadError(RuntimeError):
@@ -53,7 +63,9 @@ class PassOutput:
 
 @dataclass(frozen=True)
 class ModelOutput:
-    passes: dict[str, PassOutput]  # "fused", "rgb", "depth"
+    """Every pass of one call, by ``Condition``, and the fused pass's gate weights."""
+
+    passes: Mapping[Condition, PassOutput]
     gate_weights: np.ndarray | None  # float32 [2, h, w], fused pass
 
 
@@ -88,21 +100,24 @@ class OnnxModel:
         except Exception as exc:  # onnxruntime raises several types for a bad file
             raise ModelLoadError(f"cannot load ONNX model {path}: {exc}") from exc
         self.info = self._read_info(path)
-        self.passes = tuple(p for p in PASSES if f"{p}_boxes" in self.info.outputs)
-        self._output_names = [f"{p}_{k}" for p in self.passes for k in ("boxes", "scores", "masks")]
-        if "gate_weights" in self.info.outputs:
-            self._output_names.append("gate_weights")
+        # The conditions the graph runs (a fused-only export has just the fused pass).
+        self.conditions = tuple(
+            c for c in CONDITIONS if output_name(c, "boxes") in self.info.outputs
+        )
+        self._output_names = list(output_names(self.conditions))
+        if GATE_OUTPUT in self.info.outputs:
+            self._output_names.append(GATE_OUTPUT)
 
     def _read_info(self, path: Path) -> ModelInfo:
         inputs = {i.name: list(i.shape) for i in self.session.get_inputs()}
         outputs = {o.name: list(o.shape) for o in self.session.get_outputs()}
         missing = [n for n in INPUT_NAMES if n not in inputs]
         # A fused-only export (benchmarks) has just the fused outputs; the service needs all.
-        missing += [n for n in OUTPUT_NAMES if n.startswith("fused_") and n not in outputs]
+        missing += [n for n in output_names((Condition.FUSED,)) if n not in outputs]
         if missing:
             raise ModelLoadError(f"{path} does not follow the ONNX contract; missing {missing}")
         meta = self.session.get_modelmeta().custom_metadata_map
-        rgb_shape = inputs["rgb"]
+        rgb_shape = inputs[RGB_INPUT]
 
         def _int(key: str, fallback: Any) -> int:
             value = meta.get(key, fallback)
@@ -127,25 +142,29 @@ class OnnxModel:
     def run(
         self, rgb: np.ndarray | None, depth: np.ndarray | None, presence: tuple[float, float]
     ) -> ModelOutput:
-        """rgb float32 [3, H, W] and depth float32 [H, W] at the model size; None = absent."""
+        """rgb float32 [3, H, W] and depth float32 [H, W] at the model size; None = absent.
+
+        ``presence`` is (rgb, depth), as ``Condition.presence``. Returns every pass the graph
+        has, keyed by ``Condition``, in model-input pixels."""
         h, w = self.info.input_height, self.info.input_width
         feeds = {
-            "rgb": (rgb if rgb is not None else np.zeros((3, h, w), np.float32))[None],
-            "depth": (depth if depth is not None else np.zeros((h, w), np.float32))[None, None],
-            "presence": np.asarray(presence, dtype=np.float32),
+            RGB_INPUT: (rgb if rgb is not None else np.zeros((3, h, w), np.float32))[None],
+            DEPTH_INPUT: (depth if depth is not None else np.zeros((h, w), np.float32))[None, None],
+            PRESENCE_INPUT: np.asarray(presence, dtype=np.float32),
         }
         values = dict(
             zip(self._output_names, self.session.run(self._output_names, feeds), strict=True)
         )
+        m = self.info.mask_size
         passes = {
-            p: PassOutput(
-                boxes=values[f"{p}_boxes"].reshape(-1, 4),
-                scores=values[f"{p}_scores"].reshape(-1),
-                masks=values[f"{p}_masks"].reshape(-1, self.info.mask_size, self.info.mask_size),
+            c: PassOutput(
+                boxes=values[output_name(c, "boxes")].reshape(-1, 4),
+                scores=values[output_name(c, "scores")].reshape(-1),
+                masks=values[output_name(c, "masks")].reshape(-1, m, m),
             )
-            for p in self.passes
+            for c in self.conditions
         }
-        return ModelOutput(passes, values.get("gate_weights"))
+        return ModelOutput(passes, values.get(GATE_OUTPUT))
 
     def warmup(self, runs: int) -> None:
         """Run the model on synthetic input so the first request does not pay for allocation."""
@@ -154,4 +173,4 @@ class OnnxModel:
         rgb = rng.standard_normal((3, h, w), dtype=np.float32)
         depth = rng.random((h, w), dtype=np.float32)
         for _ in range(runs):
-            self.run(rgb, depth, (1.0, 1.0))
+            self.run(rgb, depth, Condition.FUSED.presence)

@@ -14,6 +14,7 @@ from typing import Literal
 import cv2
 import numpy as np
 
+from service.contract import Modality
 from service.perception.preprocess import DepthRange, invalid_depth_mask
 
 Status = Literal["ok", "missing", "failed"]
@@ -38,7 +39,7 @@ class HealthThresholds:
 class Health:
     """Verdict on one modality. ``reason`` is None when ``status`` is ``ok``."""
 
-    modality: str
+    modality: Modality
     status: Status
     reason: str | None = None
     detail: str | None = None
@@ -48,7 +49,7 @@ class Health:
         return self.status == "ok"
 
     @classmethod
-    def missing(cls, modality: str) -> Health:
+    def missing(cls, modality: Modality) -> Health:
         return cls(modality, "missing", "missing", f"no {modality} image was uploaded")
 
 
@@ -70,14 +71,18 @@ def check_rgb(rgb: np.ndarray, t: HealthThresholds = HealthThresholds()) -> Heal
     s = np.ascontiguousarray(_subsample(rgb))
     dark = _fraction_in(s, 0, t.rgb_dark_level)
     if dark >= t.rgb_black_fraction:
-        return Health("rgb", "failed", "rgb_black", f"{dark:.1%} of pixels are black")
+        return Health(Modality.RGB, "failed", "rgb_black", f"{dark:.1%} of pixels are black")
     bright = _fraction_in(s, t.rgb_bright_level, 255)
     if bright >= t.rgb_saturated_fraction:
-        return Health("rgb", "failed", "rgb_saturated", f"{bright:.1%} of pixels are saturated")
+        return Health(
+            Modality.RGB, "failed", "rgb_saturated", f"{bright:.1%} of pixels are saturated"
+        )
     std = float(cv2.meanStdDev(s)[1].max())
     if std < t.rgb_constant_std:
-        return Health("rgb", "failed", "rgb_constant", f"frame is constant (channel std {std:.2f})")
-    return Health("rgb", "ok")
+        return Health(
+            Modality.RGB, "failed", "rgb_constant", f"frame is constant (channel std {std:.2f})"
+        )
+    return Health(Modality.RGB, "ok")
 
 
 def check_depth(
@@ -93,10 +98,10 @@ def check_depth(
     invalid = invalid_depth_mask(s, depth_range)
     frac = float(invalid.mean())
     if frac >= 1.0:
-        return Health("depth", "failed", "depth_empty", "no valid depth pixel")
+        return Health(Modality.DEPTH, "failed", "depth_empty", "no valid depth pixel")
     if frac > t.depth_max_invalid_fraction:
         return Health(
-            "depth",
+            Modality.DEPTH,
             "failed",
             "depth_mostly_invalid",
             f"{frac:.1%} of depth pixels invalid (limit {t.depth_max_invalid_fraction:.0%})",
@@ -105,6 +110,9 @@ def check_depth(
     spread = float(valid.max() - valid.min())
     if spread <= t.depth_constant_range_m:
         return Health(
-            "depth", "failed", "depth_constant", f"depth is constant (range {spread * 1000:.2f} mm)"
+            Modality.DEPTH,
+            "failed",
+            "depth_constant",
+            f"depth is constant (range {spread * 1000:.2f} mm)",
         )
-    return Health("depth", "ok")
+    return Health(Modality.DEPTH, "ok")

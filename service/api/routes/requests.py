@@ -9,8 +9,9 @@ from fastapi import APIRouter, Query, Response
 
 from service.api.deps import StateDep
 from service.api.errors import NotFoundError
-from service.api.overlay import render_result
-from service.api.window import WindowEntry, detail, summary
+from service.api.schemas import RequestDetail, RequestList, RequestSummary
+from service.dataplane.overlay import render_result
+from service.dataplane.window import WindowEntry
 
 router = APIRouter(tags=["requests"])
 
@@ -25,21 +26,23 @@ def _entry(state: StateDep, request_id: str) -> WindowEntry:
     return entry
 
 
-@router.get("/v1/requests")
-async def list_requests(state: StateDep, limit: Annotated[int | None, Query(ge=1)] = None) -> dict:
+@router.get("/v1/requests", response_model=RequestList)
+async def list_requests(
+    state: StateDep, limit: Annotated[int | None, Query(ge=1)] = None
+) -> RequestList:
     """Summaries of the most recent requests, newest first."""
     entries = state.window.latest(limit)
-    return {
-        "window_size": state.window.size,
-        "count": len(entries),
-        "requests": [summary(e) for e in entries],
-    }
+    return RequestList(
+        window_size=state.window.size,
+        count=len(entries),
+        requests=[RequestSummary.from_entry(e) for e in entries],
+    )
 
 
-@router.get("/v1/requests/{request_id}")
-async def get_request(state: StateDep, request_id: str) -> dict:
+@router.get("/v1/requests/{request_id}", response_model=RequestDetail)
+async def get_request(state: StateDep, request_id: str) -> RequestDetail:
     """One request in full: objects with MC per modality and reasons, gate weights."""
-    return detail(_entry(state, request_id))
+    return RequestDetail.from_entry(_entry(state, request_id))
 
 
 @router.get(

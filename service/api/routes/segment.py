@@ -7,10 +7,9 @@ from typing import Any
 from fastapi import APIRouter, Request, Response
 
 from service.api.deps import ModelDep, RequestIdDep, StateDep
-from service.api.handler import handle_segment, segment_view
-from service.api.overlay import render_result
-from service.api.schemas import ErrorResponse, SegmentResponse
-from service.api.window import timings_view
+from service.api.handler import handle_segment
+from service.api.schemas import ErrorResponse, SegmentResponse, timings_ms
+from service.dataplane.overlay import render_result
 
 router = APIRouter(tags=["segment"])
 
@@ -59,12 +58,15 @@ _ERRORS: dict[int | str, dict[str, Any]] = {
 
 
 @router.post("/v1/segment", response_model=SegmentResponse, openapi_extra=_FORM, responses=_ERRORS)
-async def segment(request: Request, state: StateDep, _: ModelDep, request_id: RequestIdDep) -> dict:
+async def segment(
+    request: Request, state: StateDep, _: ModelDep, request_id: RequestIdDep
+) -> SegmentResponse:
     """Segment the uploaded RGB and/or depth; every object with MC scores and pick safety."""
+    # The body is built in the pool (timed as the "encode" stage); the total comes after.
     result, body, elapsed = await handle_segment(
-        request, state, request_id, "segment", segment_view
+        request, state, request_id, "segment", SegmentResponse.from_result
     )
-    body["timings_ms"] = timings_view(result, elapsed)
+    body.timings_ms = timings_ms(result.timings, elapsed)
     return body
 
 
@@ -82,7 +84,7 @@ async def segment_overlay(
         request, state, request_id, "overlay", render_result
     )
     headers = {
-        "X-MMRNet-Mode": result.mode,
+        "X-MMRNet-Mode": result.mode.value,
         "X-MMRNet-Objects": str(len(result.objects)),
         "X-MMRNet-Unsafe": str(result.n_unsafe),
     }

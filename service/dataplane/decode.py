@@ -2,7 +2,8 @@
 
 RGB: PNG or JPEG, 8-bit, 3 channels (an alpha channel is dropped). Depth: 16-bit PNG in sensor
 units (millimetres by default), ``.npy`` float in metres, or a float TIFF in metres (16-bit
-TIFF is read like the PNG). Every failure raises a ``ServiceError`` that names the problem.
+TIFF is read like the PNG). Every failure raises an ``InputError`` whose ``code`` names the
+problem (``rgb_corrupt``, ``depth_wrong_bit_depth``, ...).
 """
 
 from __future__ import annotations
@@ -13,11 +14,12 @@ import struct
 import cv2
 import numpy as np
 
-from service.api.errors import (
-    BadInputError,
-    PayloadTooLargeError,
-    UnprocessableInputError,
-    UnsupportedMediaError,
+from service.contract import Modality
+from service.dataplane.errors import (
+    CorruptInputError,
+    InputTooLargeError,
+    UnsupportedFormatError,
+    UnusableInputError,
 )
 
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
@@ -42,7 +44,9 @@ def sniff(data: bytes) -> str | None:
 def _png_header(data: bytes, part: str) -> tuple[int, int, int, int]:
     """(width, height, bit depth, colour type) from the IHDR chunk."""
     if len(data) < 33 or data[12:16] != b"IHDR":
-        raise BadInputError(f"{part}: truncated or malformed PNG header", code=f"{part}_corrupt")
+        raise CorruptInputError(
+            f"{part}: truncated or malformed PNG header", code=f"{part}_corrupt"
+        )
     width, height, bit_depth, colour = struct.unpack(">IIBB", data[16:26])
     return width, height, bit_depth, colour
 
@@ -63,7 +67,9 @@ def _jpeg_size(data: bytes, part: str) -> tuple[int, int]:
             height, width = struct.unpack(">HH", data[i + 5 : i + 9])
             return width, height
         i += 2 + length
-    raise BadInputError(f"{part}: JPEG without a frame header (truncated?)", code=f"{part}_corrupt")
+    raise CorruptInputError(
+        f"{part}: JPEG without a frame header (truncated?)", code=f"{part}_corrupt"
+    )
 
 
 def _tiff_size(data: bytes, part: str) -> tuple[int, int]:
@@ -82,16 +88,16 @@ def _tiff_size(data: bytes, part: str) -> tuple[int, int]:
                 dims[tag] = struct.unpack(fmt, value[: struct.calcsize(fmt)])[0]
         return dims[256], dims[257]
     except (struct.error, KeyError, IndexError) as exc:
-        raise BadInputError(
+        raise CorruptInputError(
             f"{part}: truncated or malformed TIFF header", code=f"{part}_corrupt"
         ) from exc
 
 
 def _check_pixels(width: int, height: int, max_pixels: int, part: str) -> None:
     if width <= 0 or height <= 0:
-        raise BadInputError(f"{part}: image has size {width}x{height}", code=f"{part}_corrupt")
+        raise CorruptInputError(f"{part}: image has size {width}x{height}", code=f"{part}_corrupt")
     if width * height > max_pixels:
-        raise PayloadTooLargeError(
+        raise InputTooLargeError(
             f"{part}: {width}x{height} = {width * height} pixels exceeds the limit of {max_pixels}",
             code="too_many_pixels",
         )
@@ -100,7 +106,7 @@ def _check_pixels(width: int, height: int, max_pixels: int, part: str) -> None:
 def _imdecode(data: bytes, part: str) -> np.ndarray:
     img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED)
     if img is None:
-        raise BadInputError(
+        raise CorruptInputError(
             f"{part}: image data cannot be decoded (truncated or corrupt)", code=f"{part}_corrupt"
         )
     return img
@@ -109,33 +115,33 @@ def _imdecode(data: bytes, part: str) -> np.ndarray:
 def _check_complete_png(data: bytes, part: str) -> None:
     # libpng through OpenCV may decode a truncated file into a partly grey image; refuse it.
     if not data.rstrip(b"\x00").endswith(b"IEND\xaeB`\x82"):
-        raise BadInputError(f"{part}: PNG is truncated (no IEND chunk)", code=f"{part}_corrupt")
+        raise CorruptInputError(f"{part}: PNG is truncated (no IEND chunk)", code=f"{part}_corrupt")
 
 
 def rgb_size(data: bytes, max_pixels: int) -> tuple[int, int]:
     """(width, height) of an RGB upload from its header, after the format and size checks."""
     fmt = sniff(data)
     if fmt == "png":
-        width, height, bit_depth, colour = _png_header(data, "rgb")
-        _check_pixels(width, height, max_pixels, "rgb")
+        width, height, bit_depth, colour = _png_header(data, Modality.RGB)
+        _check_pixels(width, height, max_pixels, Modality.RGB)
         if bit_depth != 8:
-            raise UnprocessableInputError(
+            raise UnusableInputError(
                 f"rgb: PNG has {bit_depth}-bit samples; 8-bit RGB is required",
                 code="rgb_wrong_bit_depth",
             )
         if colour not in (2, 3, 6):  # RGB, palette, RGBA
-            raise UnprocessableInputError(
+            raise UnusableInputError(
                 "rgb: PNG is greyscale; a 3-channel RGB image is required",
                 code="rgb_wrong_channels",
             )
-        _check_complete_png(data, "rgb")
+        _check_complete_png(data, Modality.RGB)
     elif fmt == "jpeg":
-        width, height = _jpeg_size(data, "rgb")
-        _check_pixels(width, height, max_pixels, "rgb")
+        width, height = _jpeg_size(data, Modality.RGB)
+        _check_pixels(width, height, max_pixels, Modality.RGB)
         if not data.rstrip(b"\x00").endswith(b"\xff\xd9"):
-            raise BadInputError("rgb: JPEG is truncated (no end marker)", code="rgb_corrupt")
+            raise CorruptInputError("rgb: JPEG is truncated (no end marker)", code="rgb_corrupt")
     else:
-        raise UnsupportedMediaError(
+        raise UnsupportedFormatError(
             "rgb: not a PNG or JPEG image" + (f" (got {fmt})" if fmt else ""),
             code="rgb_unsupported_format",
         )
@@ -145,19 +151,19 @@ def rgb_size(data: bytes, max_pixels: int) -> tuple[int, int]:
 def decode_rgb(data: bytes, size: tuple[int, int]) -> np.ndarray:
     """PNG/JPEG bytes whose header ``rgb_size`` checked and read as ``size`` (width, height)
     -> uint8 [H, W, 3] RGB."""
-    img = _imdecode(data, "rgb")
+    img = _imdecode(data, Modality.RGB)
     if img.shape[:2] != (size[1], size[0]):
-        raise BadInputError(
+        raise CorruptInputError(
             f"rgb: header says {size[0]}x{size[1]} but the image decodes to "
             f"{img.shape[1]}x{img.shape[0]}",
             code="rgb_corrupt",
         )
     if img.dtype != np.uint8:
-        raise UnprocessableInputError(
+        raise UnusableInputError(
             f"rgb: decoded to {img.dtype}; 8-bit RGB is required", code="rgb_wrong_bit_depth"
         )
     if img.ndim != 3 or img.shape[2] not in (3, 4):
-        raise UnprocessableInputError(
+        raise UnusableInputError(
             "rgb: image is greyscale; a 3-channel RGB image is required", code="rgb_wrong_channels"
         )
     code = cv2.COLOR_BGRA2RGB if img.shape[2] == 4 else cv2.COLOR_BGR2RGB
@@ -167,7 +173,7 @@ def decode_rgb(data: bytes, size: tuple[int, int]) -> np.ndarray:
 def _finite_metres(depth: np.ndarray, nonfinite_as_invalid: bool) -> np.ndarray:
     finite = np.isfinite(depth)
     if not nonfinite_as_invalid and not finite.all():
-        raise UnprocessableInputError(
+        raise UnusableInputError(
             f"depth: {int((~finite).sum())} NaN/inf values; mark invalid pixels with 0 "
             "(or set MMRNET_DEPTH_NONFINITE_AS_INVALID=true)",
             code="depth_not_finite",
@@ -175,7 +181,7 @@ def _finite_metres(depth: np.ndarray, nonfinite_as_invalid: bool) -> np.ndarray:
     with np.errstate(invalid="ignore"):
         negative = depth < 0
     if negative.any():
-        raise UnprocessableInputError(
+        raise UnusableInputError(
             f"depth: {int(negative.sum())} negative values; depth must be >= 0 (0 = invalid)",
             code="depth_negative",
         )
@@ -196,31 +202,31 @@ def decode_depth(
     """
     fmt = sniff(data)
     if fmt == "png":
-        width, height, bit_depth, colour = _png_header(data, "depth")
-        _check_pixels(width, height, max_pixels, "depth")
+        width, height, bit_depth, colour = _png_header(data, Modality.DEPTH)
+        _check_pixels(width, height, max_pixels, Modality.DEPTH)
         if bit_depth != 16 or colour != 0:
-            raise UnprocessableInputError(
+            raise UnusableInputError(
                 f"depth: PNG is {bit_depth}-bit colour type {colour}; a 16-bit single-channel "
                 "PNG is required",
                 code="depth_wrong_bit_depth",
             )
-        _check_complete_png(data, "depth")
-        raw = _imdecode(data, "depth")
+        _check_complete_png(data, Modality.DEPTH)
+        raw = _imdecode(data, Modality.DEPTH)
     elif fmt == "tiff":
-        width, height = _tiff_size(data, "depth")
-        _check_pixels(width, height, max_pixels, "depth")
-        raw = _imdecode(data, "depth")
+        width, height = _tiff_size(data, Modality.DEPTH)
+        _check_pixels(width, height, max_pixels, Modality.DEPTH)
+        raw = _imdecode(data, Modality.DEPTH)
     elif fmt == "npy":
         raw = _load_npy(data, max_pixels)
     else:
-        raise UnsupportedMediaError(
+        raise UnsupportedFormatError(
             "depth: not a 16-bit PNG, .npy or TIFF file" + (f" (got {fmt})" if fmt else ""),
             code="depth_unsupported_format",
         )
     if raw.ndim == 3 and raw.shape[2] == 1:
         raw = raw[:, :, 0]
     if raw.ndim != 2:
-        raise UnprocessableInputError(
+        raise UnusableInputError(
             f"depth: expected a single-channel [H, W] map, got shape {raw.shape}",
             code="depth_wrong_channels",
         )
@@ -229,7 +235,7 @@ def decode_depth(
     if raw.dtype.kind == "f":
         depth = raw.astype(np.float32) * np.float32(scale_m or 1.0)
         return _finite_metres(depth, nonfinite_as_invalid)
-    raise UnprocessableInputError(
+    raise UnusableInputError(
         f"depth: samples are {raw.dtype}; expected uint16 (PNG/TIFF) or float (metres)",
         code="depth_wrong_bit_depth",
     )
@@ -246,21 +252,21 @@ def _load_npy(data: bytes, max_pixels: int) -> np.ndarray:
         )
         shape, _, dtype = read(buf)
     except (ValueError, SyntaxError, EOFError) as exc:
-        raise BadInputError(f"depth: malformed .npy header: {exc}", code="depth_corrupt") from exc
+        raise CorruptInputError(
+            f"depth: malformed .npy header: {exc}", code="depth_corrupt"
+        ) from exc
     if dtype.hasobject:
-        raise UnprocessableInputError(
-            "depth: .npy holds Python objects", code="depth_wrong_bit_depth"
-        )
+        raise UnusableInputError("depth: .npy holds Python objects", code="depth_wrong_bit_depth")
     if len(shape) not in (2, 3):
-        raise UnprocessableInputError(
+        raise UnusableInputError(
             f"depth: .npy has shape {shape}; expected [H, W]", code="depth_wrong_channels"
         )
-    _check_pixels(shape[1], shape[0], max_pixels, "depth")
+    _check_pixels(shape[1], shape[0], max_pixels, Modality.DEPTH)
     buf.seek(0)
     try:
         return np.load(buf, allow_pickle=False)
     except (ValueError, OSError, EOFError) as exc:
-        raise BadInputError(
+        raise CorruptInputError(
             f"depth: .npy data is truncated or corrupt: {exc}", code="depth_corrupt"
         ) from exc
 
@@ -273,7 +279,7 @@ def register_depth(depth: np.ndarray, frame: tuple[int, int], tolerance: float) 
     if (hd, wd) == (hr, wr):
         return depth
     if abs(hr * wd - hd * wr) > tolerance * hr * wd:
-        raise UnprocessableInputError(
+        raise UnusableInputError(
             f"rgb is {wr}x{hr} but depth is {wd}x{hd}: different aspect ratios cannot be "
             "registered; upload depth at the RGB size or the same aspect ratio",
             code="size_mismatch",

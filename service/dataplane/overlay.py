@@ -6,12 +6,25 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
+from service.contract import Modality
+from service.dataplane.result import SegmentResult
+from service.perception.consistency import RLE
 from service.perception.masks import decode_rle
 
 RED, YELLOW, GREEN, WHITE = (255, 0, 0), (255, 255, 0), (0, 255, 0), (255, 255, 255)
 
 
-def _contours(rle: dict) -> list[np.ndarray]:
+def depth_background(depth_m: np.ndarray) -> np.ndarray:
+    """A grey depth picture for the overlay when there is no RGB frame."""
+    valid = np.isfinite(depth_m) & (depth_m > 0)
+    out = np.zeros(depth_m.shape, np.uint8)
+    if valid.any():
+        near, far = float(depth_m[valid].min()), float(depth_m[valid].max())
+        out[valid] = (255 * (far - depth_m[valid]) / max(far - near, 1e-6)).astype(np.uint8)
+    return np.repeat(out[:, :, None], 3, axis=2)
+
+
+def _contours(rle: RLE) -> list[np.ndarray]:
     mask = decode_rle([rle])[0].astype(np.uint8)
     contours, _ = cv2.findContours(mask, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
     return list(contours)
@@ -21,9 +34,9 @@ def render_overlay(
     background: np.ndarray,
     width: int,
     height: int,
-    fused: list[tuple[dict, bool, int, list[float]]],
-    rgb_rles: list[dict],
-    depth_rles: list[dict],
+    fused: list[tuple[RLE, bool, int, list[float]]],
+    rgb_rles: list[RLE],
+    depth_rles: list[RLE],
 ) -> bytes:
     """PNG bytes at ``width`` x ``height``; ``fused`` holds (rle, pick_safe, id, box)."""
     img = np.ascontiguousarray(
@@ -52,13 +65,14 @@ def render_overlay(
     return png.tobytes()
 
 
-def render_result(result) -> bytes:
+def render_result(result: SegmentResult) -> bytes:
     """The overlay of a ``SegmentResult``."""
+    uni = result.unimodal
     return render_overlay(
         result.background,
         result.width,
         result.height,
         [(o.rle, o.pick_safe, o.id, o.box) for o in result.objects],
-        result.unimodal["rgb"].rles if "rgb" in result.unimodal else [],
-        result.unimodal["depth"].rles if "depth" in result.unimodal else [],
+        uni[Modality.RGB].rles if Modality.RGB in uni else [],
+        uni[Modality.DEPTH].rles if Modality.DEPTH in uni else [],
     )

@@ -11,10 +11,11 @@ from __future__ import annotations
 import numpy as np
 from pycocotools import mask as mask_utils
 
+from service.perception.consistency import RLE
 from service.perception.masks import paste_mask, paste_window
 
 
-def crop_to_rle(crop: np.ndarray, top: int, left: int, height: int, width: int) -> dict:
+def crop_to_rle(crop: np.ndarray, top: int, left: int, height: int, width: int) -> RLE:
     """COCO compressed RLE (counts str) of an HxW mask that is zero outside ``crop``."""
     ch, cw = crop.shape
     if ch == 0 or cw == 0 or not crop.any():
@@ -46,9 +47,10 @@ def masks_to_rles(
     height: int,
     width: int,
     scale: tuple[float, float],
-) -> tuple[list[dict], np.ndarray]:
+) -> tuple[list[RLE], np.ndarray]:
     """Box-frame mask probabilities (boxes in model pixels) -> RLEs at HxW and mask areas."""
-    rles, areas = [], np.zeros(len(boxes), np.int64)
+    rles: list[RLE] = []
+    areas = np.zeros(len(boxes), np.int64)
     for i, (box, prob) in enumerate(zip(boxes, masks, strict=True)):
         window = paste_window(box, height, width, scale)
         crop = paste_mask(box, prob, window, scale=scale)

@@ -1,0 +1,85 @@
+"""From a model pass to detections at the upload size, and their multimodal consistency.
+
+Both functions here are the one implementation used by the service, the evaluation and the
+study's fault sweep, so the MC figures measured offline describe what the service returns.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from dataclasses import dataclass
+
+import numpy as np
+
+from service.contract import Modality
+from service.dataplane.rle import masks_to_rles
+from service.inference.session import PassOutput
+from service.perception.consistency import RLE, MCScores, mc_scores
+
+
+@dataclass(frozen=True)
+class Detections:
+    """One pass at upload resolution, above the score threshold."""
+
+    boxes: np.ndarray  # float32 [N, 4] xyxy upload pixels
+    scores: np.ndarray  # float32 [N]
+    rles: list[RLE]  # COCO compressed RLE at the upload size, counts as str
+    areas: np.ndarray  # int64 [N] mask pixels
+
+    def __len__(self) -> int:
+        return len(self.scores)
+
+
+def detections_at(
+    pass_output: PassOutput,
+    threshold: float,
+    scale: tuple[float, float],
+    width: int,
+    height: int,
+) -> Detections:
+    """The detections of one pass with score >= ``threshold``, mapped to ``width`` x ``height``.
+
+    ``pass_output`` is in model-input pixels; ``scale`` = (sy, sx) maps them to the target
+    image (``height / input_height``, ``width / input_width``). Boxes are scaled and clipped to
+    the image; the box-frame masks are pasted once, directly at the target size, and encoded as
+    COCO RLE. The one implementation used by the service (upload size), the evaluation and the
+    study's fault sweep (the dataset's stored size).
+    """
+    keep = pass_output.scores >= threshold
+    sy, sx = scale
+    raw_boxes = pass_output.boxes[keep]
+    boxes = (raw_boxes * np.array([sx, sy, sx, sy], np.float32)).astype(np.float32)
+    np.clip(boxes[:, 0::2], 0, width, out=boxes[:, 0::2])
+    np.clip(boxes[:, 1::2], 0, height, out=boxes[:, 1::2])
+    rles, areas = masks_to_rles(raw_boxes, pass_output.masks[keep], height, width, scale)
+    return Detections(boxes, pass_output.scores[keep].astype(np.float32), rles, areas)
+
+
+def consistency(fused: Detections, unimodal: Mapping[Modality, Detections]) -> MCScores:
+    """Box and mask MC (paper, section 3.2) of the fused detections against each modality's.
+
+    Wraps ``service.perception.consistency.mc_scores``; pass the detections that take part
+    (those ``detections_at`` kept). The one implementation used by the service, the evaluation
+    and the study's fault sweep.
+    """
+    return mc_scores(fused.boxes, fused.rles, {m: (d.boxes, d.rles) for m, d in unimodal.items()})
+
+
+@dataclass(frozen=True)
+class ObjectMC:
+    """The MC scores of one fused object: combined and per modality, box and mask."""
+
+    box: float
+    mask: float
+    box_per_modality: dict[Modality, float]
+    mask_per_modality: dict[Modality, float]
+
+
+def object_mc(mc: MCScores, k: int) -> ObjectMC:
+    """The scores of fused object ``k``."""
+    return ObjectMC(
+        box=float(mc.box.object_mc[k]),
+        mask=float(mc.mask.object_mc[k]),
+        box_per_modality={Modality(m): float(a[k]) for m, a in mc.box.per_modality.items()},
+        mask_per_modality={Modality(m): float(a[k]) for m, a in mc.mask.per_modality.items()},
+    )

@@ -1,0 +1,53 @@
+"""Pick safety: why an object is not safe to pick (MC thresholds, the degraded-mode policy)."""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Literal
+
+from service.contract import Condition
+from service.dataplane.postprocess import ObjectMC
+
+DegradedPolicy = Literal["unsafe", "score"]
+
+# Order of severity: the first reason of an object is its primary reason (metrics label).
+REASON_ORDER: tuple[str, ...] = (
+    "degraded_mode",
+    "degraded_low_score",
+    "mc_mask_below_threshold",
+    "mc_box_below_threshold",
+)
+
+
+@dataclass(frozen=True)
+class PickPolicy:
+    """The thresholds one request is judged by."""
+
+    mc_mask_threshold: float  # mask MC below this: unsafe
+    mc_box_threshold: float  # box MC below this: unsafe
+    # One modality (no MC): "unsafe" marks every object unsafe; "score" keeps objects whose
+    # detection score reaches degraded_score_threshold.
+    degraded_policy: DegradedPolicy
+    degraded_score_threshold: float
+
+
+def decide_safety(
+    condition: Condition, score: float, mc: ObjectMC | None, policy: PickPolicy
+) -> list[str]:
+    """Reasons an object is not pick-safe (empty: safe)."""
+    if condition is not Condition.FUSED or mc is None:
+        if policy.degraded_policy == "score":
+            return [] if score >= policy.degraded_score_threshold else ["degraded_low_score"]
+        return ["degraded_mode"]
+    reasons = []
+    if mc.mask < policy.mc_mask_threshold:
+        reasons.append("mc_mask_below_threshold")
+    if mc.box < policy.mc_box_threshold:
+        reasons.append("mc_box_below_threshold")
+    return reasons
+
+
+def primary_reason(reasons: Sequence[str]) -> str:
+    """The most severe of an unsafe object's reasons (``REASON_ORDER``)."""
+    return min(reasons, key=REASON_ORDER.index)

@@ -1,0 +1,130 @@
+"""The segment request's domain steps: upload bytes in, scored objects out. No HTTP.
+
+Runs in the inference thread pool: decode, sensor health and preprocessing per modality (side
+by side), the condition from health, one model call for every pass, the passes mapped to the
+upload size (masks pasted once, directly at the upload resolution, and RLE-encoded), MC in fused
+mode, and each object's pick-safety verdict.
+"""
+
+from __future__ import annotations
+
+from service.contract import MODALITIES, Condition, Modality, unimodal
+from service.dataplane.conditions import decide_condition
+from service.dataplane.decode import rgb_size
+from service.dataplane.errors import UnusableInputError
+from service.dataplane.inputs import depth_input, rgb_input, side_by_side
+from service.dataplane.model import SegmentationModel
+from service.dataplane.overlay import depth_background
+from service.dataplane.postprocess import consistency, detections_at, object_mc
+from service.dataplane.result import ObjectResult, SegmentParams, SegmentResult
+from service.dataplane.safety import PickPolicy, decide_safety
+from service.dataplane.timing import StageTimer
+from service.settings import Settings
+
+
+def pick_policy(params: SegmentParams, settings: Settings) -> PickPolicy:
+    """The request's MC thresholds with the service's degraded-mode policy."""
+    return PickPolicy(
+        mc_mask_threshold=params.mc_mask_threshold,
+        mc_box_threshold=params.mc_box_threshold,
+        degraded_policy=settings.degraded_policy,
+        degraded_score_threshold=settings.degraded_score_threshold,
+    )
+
+
+def run_segment(
+    model: SegmentationModel,
+    settings: Settings,
+    params: SegmentParams,
+    rgb_bytes: bytes | None,
+    depth_bytes: bytes | None,
+    request_id: str,
+) -> SegmentResult:
+    """Decode, check sensors, run the model's passes, score MC and decide pick safety.
+
+    Raises an ``InputError`` for input that cannot be used (``no_modality`` without either
+    part, ``NoUsableModalityError`` when neither passes its checks).
+    """
+    if rgb_bytes is None and depth_bytes is None:
+        raise UnusableInputError(
+            "neither rgb nor depth was uploaded; send at least one", code="no_modality"
+        )
+    t = StageTimer()
+    info = model.info
+    h_in, w_in = info.input_height, info.input_width
+
+    # The RGB header gives the frame depth is registered to, before either is decoded.
+    with t("decode"):
+        frame = rgb_size(rgb_bytes, settings.max_pixels) if rgb_bytes is not None else None
+    rgb, depth = side_by_side(
+        lambda: rgb_input(rgb_bytes, frame, settings, w_in, h_in),
+        lambda: depth_input(depth_bytes, frame, settings, params.depth_scale, w_in, h_in),
+    )
+    t.add_slowest(rgb.timer, depth.timer)
+    size = rgb.size if rgb.size is not None else depth.size
+    assert size is not None  # at least one part was uploaded and decoded
+    width, height = size
+    health = {Modality.RGB: rgb.health, Modality.DEPTH: depth.health}
+    with t("preprocess"):
+        if rgb.at_model_size is not None:
+            background = rgb.at_model_size
+        else:
+            assert depth.at_model_size is not None
+            background = depth_background(depth.at_model_size)
+
+    condition = decide_condition(health)
+    fused_mode = condition is Condition.FUSED
+
+    with t("inference"):
+        out = model.run(rgb.model_input, depth.model_input, condition.presence)
+
+    with t("postprocess"):
+        scale = (height / h_in, width / w_in)
+        thr = params.score_threshold
+        fused = detections_at(out.passes[Condition.FUSED], thr, scale, width, height)
+        uni = (
+            {
+                m: detections_at(out.passes[unimodal(m)], thr, scale, width, height)
+                for m in MODALITIES
+            }
+            if fused_mode
+            else {}
+        )
+
+    with t("consistency"):
+        mc = consistency(fused, uni) if fused_mode else None
+        policy = pick_policy(params, settings)
+        objects = []
+        for k in range(len(fused)):
+            mc_k = object_mc(mc, k) if mc is not None else None
+            score = float(fused.scores[k])
+            reasons = decide_safety(condition, score, mc_k, policy)
+            objects.append(
+                ObjectResult(
+                    id=k,
+                    score=score,
+                    box=[round(float(v), 2) for v in fused.boxes[k]],
+                    area=int(fused.areas[k]),
+                    rle=fused.rles[k],
+                    mc=mc_k,
+                    pick_safe=not reasons,
+                    reasons=reasons,
+                )
+            )
+
+    return SegmentResult(
+        request_id=request_id,
+        model=info,
+        mode=condition,
+        width=width,
+        height=height,
+        health=health,
+        params=params,
+        degraded_policy=settings.degraded_policy,
+        objects=objects,
+        unimodal=uni,
+        mc=mc,
+        gate_weights=out.gate_weights,
+        background=background,
+        timings=t.times,
+    )
