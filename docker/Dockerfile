@@ -25,7 +25,8 @@ RUN groupadd --system --gid "${UID}" mmrnet \
         --no-create-home --shell /usr/sbin/nologin mmrnet
 
 COPY --from=build /opt/venv /opt/venv
-COPY models/mmrnet_default.onnx models/mmrnet_default.json models/mmrnet_default.md /opt/mmrnet/models/
+COPY models/mmrnet_default.onnx models/mmrnet_default.risk.json models/mmrnet_default.json \
+     models/mmrnet_default.md /opt/mmrnet/models/
 COPY dashboard /opt/mmrnet/dashboard
 COPY docker/healthcheck.py /opt/mmrnet/healthcheck.py
 

@@ -24,6 +24,14 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "export": ("model_export.export", "export a trained checkpoint to ONNX with its model card"),
     "eval": ("model_export.evaluate", "evaluate a model: COCO AP per condition and MC scores"),
     "study": ("model_export.study", "reproduce the paper's study on the simulated data"),
+    "fit-risk": (
+        "model_export.risk.cli",
+        "fit a model's pick-risk model on a shifted split and measure it",
+    ),
+    "fault-sweep": (
+        "model_export.risk.sweep",
+        "measure silent sensor faults through the service's dataplane",
+    ),
     "serve": ("service.api.serve", "run the HTTP inference service"),
 }
 

@@ -41,6 +41,12 @@ class Settings(BaseSettings):
     # Detections below this take no part in the response or MC; `mmrnet eval` uses the same
     # default, so offline MC figures describe what the service returns. None: the model's own.
     score_threshold: float | None = Field(0.5, ge=0, le=1)
+    # With both modalities: "risk" (default) judges each object by its calibrated pick risk
+    # against the operating point fitted with the model (its <model>.risk.json); "mc" by the
+    # MC thresholds below, the paper's rule. docs/api.md says why risk is the default.
+    safety_policy: Literal["risk", "mc"] = "risk"
+    # The risk model; None = beside the ONNX model as <model stem>.risk.json.
+    risk_path: Path | None = None
     # From docs/study/report.md: the lowest threshold that flags >= 80% of bad detections on
     # the validation split (`mmrnet study`); regenerate the study to re-derive it.
     mc_mask_threshold: float = Field(0.72, ge=0, le=1)
@@ -49,6 +55,11 @@ class Settings(BaseSettings):
     # objects whose detection score reaches degraded_score_threshold.
     degraded_policy: Literal["unsafe", "score"] = "unsafe"
     degraded_score_threshold: float = Field(0.95, ge=0, le=1)
+
+    @property
+    def resolved_risk_path(self) -> Path:
+        """Where the risk model is read from."""
+        return self.risk_path or self.model_path.with_name(f"{self.model_path.stem}.risk.json")
 
     # --- depth input --------------------------------------------------------------------
     depth_png_scale_m: float = Field(0.001, gt=0)  # metres per unit of a 16-bit PNG (mm)
@@ -76,6 +87,25 @@ class Settings(BaseSettings):
     max_concurrency: int = Field(1, ge=1)  # model calls at once (each uses intra_op_threads)
     max_queue: int = Field(8, ge=0)  # requests waiting for a slot; beyond it: 503
     retry_after_s: int = Field(1, ge=1)
+
+    # --- hostile and unlucky clients (docs/operations.md, "Limits and timeouts") ----------
+    # The body is read before a request takes an inference slot, under its own deadline and a
+    # minimum rate, so a stalled upload costs a connection, never another client's slot.
+    upload_timeout_s: float = Field(10.0, gt=0)
+    upload_min_bytes_per_s: int = Field(32 * 1024, ge=0)  # 0: no rate floor
+    upload_rate_grace_s: float = Field(2.0, ge=0)  # the rate is checked after this long
+    # Upload bytes held at once by all requests (memory + spool files); beyond it: 503.
+    max_upload_bytes_in_flight: int = Field(128 * 1024 * 1024, ge=1024)
+    # uvicorn: a connection must finish its request headers within header_timeout_s (from
+    # connect or from the end of the previous response); idle keep-alive connections close
+    # after keepalive_timeout_s; past max_connections a new connection gets a JSON 503.
+    header_timeout_s: float = Field(10.0, gt=0)
+    keepalive_timeout_s: int = Field(5, ge=1)
+    max_connections: int = Field(64, ge=1)
+    # Overlays are drawn with their longer side at most this (uploads up to 4096 px would
+    # cost seconds and ~100 MB each); rendered PNGs of the window are cached up to the bytes.
+    overlay_max_side: int = Field(1024, ge=64)
+    overlay_cache_bytes: int = Field(32 * 1024 * 1024, ge=0)
 
     # --- access, observability, dashboard -----------------------------------------------
     api_key: SecretStr | None = None

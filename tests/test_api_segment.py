@@ -2,18 +2,75 @@
 
 from __future__ import annotations
 
+import json
+from pathlib import Path
+
 import cv2
 import numpy as np
 import pytest
 from api_helpers import files_of, npy_bytes, png_bytes
+from pycocotools import mask as mask_utils
 
 from service.dataplane.timing import StageTimer
 from service.perception.consistency import box_consistency, mask_consistency
 from service.perception.masks import decode_rle
 
+SAMPLE = Path(__file__).resolve().parent / "data" / "sample"
+# Objects of the sample scene the model must find (mask IoU >= 0.5 with an annotation, one to
+# one). Measured with the bundled model 0.2.0: fused 13, rgb_only 9, depth_only 13 of the 20
+# annotated objects. The floors sit a few below so that a retrained model that is reasonable
+# passes, while a preprocessing or decoding regression that loses the detections fails.
+MATCH_FLOOR = {"fused": 8, "rgb_only": 5, "depth_only": 5}
+
 
 def post(client, data: dict | None = None, **parts: bytes | None):
     return client.post("/v1/segment", files=files_of(**parts), data=data or {})
+
+
+def matched_objects(objects: list[dict], annotations: list[dict], min_iou: float = 0.5) -> int:
+    """Predicted masks matched one to one to annotated masks at IoU >= ``min_iou`` (greedy by
+    IoU, as COCO's matcher does)."""
+    if not objects or not annotations:
+        return 0
+    pred = [{"size": o["mask"]["size"], "counts": o["mask"]["counts"].encode()} for o in objects]
+    true = [a["segmentation"] for a in annotations]
+    true = [{"size": t["size"], "counts": t["counts"].encode()} for t in true]
+    iou = np.asarray(mask_utils.iou(pred, true, [0] * len(true)))
+    used_p: set[int] = set()
+    used_t: set[int] = set()
+    for flat in np.argsort(-iou, axis=None):
+        k, j = np.unravel_index(flat, iou.shape)
+        if iou[k, j] < min_iou:
+            break
+        if k not in used_p and j not in used_t:
+            used_p.add(int(k))
+            used_t.add(int(j))
+    return len(used_p)
+
+
+@pytest.fixture(scope="module")
+def sample_scene() -> tuple[dict[str, bytes], list[dict]]:
+    """The repository's sample scene as uploaded bytes, with its annotations."""
+    if not (SAMPLE / "annotations.json").is_file():
+        pytest.skip("tests/data/sample/annotations.json missing")
+    files = {"rgb": (SAMPLE / "rgb.png").read_bytes(), "depth": (SAMPLE / "depth.png").read_bytes()}
+    annotations = json.loads((SAMPLE / "annotations.json").read_text())["annotations"]
+    return files, annotations
+
+
+@pytest.mark.parametrize(
+    ("parts", "mode"),
+    [(("rgb", "depth"), "fused"), (("rgb",), "rgb_only"), (("depth",), "depth_only")],
+)
+def test_model_finds_the_sample_scenes_objects(client, sample_scene, parts, mode) -> None:
+    files, annotations = sample_scene
+    body = post(client, **{p: files[p] for p in parts}).json()
+    assert body["mode"] == mode
+    found = matched_objects(body["objects"], annotations)
+    assert found >= MATCH_FLOOR[mode], (
+        f"{mode}: {found} of {len(annotations)} annotated objects found at mask IoU >= 0.5 "
+        f"({body['n_objects']} detections); the floor is {MATCH_FLOOR[mode]}"
+    )
 
 
 def test_fused_response_shape(client, scene, scene_files) -> None:
@@ -32,6 +89,7 @@ def test_fused_response_shape(client, scene, scene_files) -> None:
     assert body["n_objects"] == len(body["objects"])
     assert body["n_unsafe"] == sum(not o["pick_safe"] for o in body["objects"])
     assert body["unimodal"] is None
+    assert body["objects"], "no detections: every per-object check below would pass vacuously"
     for o in body["objects"]:
         x0, y0, x1, y1 = o["box"]
         assert 0 <= x0 <= x1 <= w and 0 <= y0 <= y1 <= h
@@ -44,6 +102,7 @@ def test_fused_response_shape(client, scene, scene_files) -> None:
 def test_rle_round_trip_at_upload_resolution(client, scene_files, scene) -> None:
     body = post(client, **scene_files).json()
     h, w = scene[0].shape[:2]
+    assert body["objects"]
     for o in body["objects"]:
         assert o["mask"]["size"] == [h, w]
         mask = decode_rle([o["mask"]])[0]
@@ -55,6 +114,7 @@ def test_mc_matches_independent_computation(client, scene_files) -> None:
     body = post(client, {"include_unimodal": "true"}, **scene_files).json()
     objs, uni = body["objects"], body["unimodal"]
     assert set(uni) == {"rgb", "depth"}
+    assert objs and uni["rgb"] and uni["depth"], "MC checked against nothing"
     fused_boxes = np.array([o["box"] for o in objs], np.float64).reshape(-1, 4)
     boxes = {m: np.array([d["box"] for d in uni[m]], np.float64).reshape(-1, 4) for m in uni}
     masks = {m: [d["mask"] for d in uni[m]] for m in uni}
@@ -68,13 +128,10 @@ def test_mc_matches_independent_computation(client, scene_files) -> None:
             assert o["mc"]["mask_per_modality"][m] == pytest.approx(
                 mask_mc.per_modality[m][k], abs=1e-9
             )
-    if objs:
-        assert body["image_mc"]["mask"] == pytest.approx(mask_mc.image_mc, abs=1e-9)
-        assert body["image_mc"]["mask_per_modality"]["depth"] == pytest.approx(
-            mask_mc.modality_mc["depth"], abs=1e-9
-        )
-    else:
-        assert body["image_mc"] is None
+    assert body["image_mc"]["mask"] == pytest.approx(mask_mc.image_mc, abs=1e-9)
+    assert body["image_mc"]["mask_per_modality"]["depth"] == pytest.approx(
+        mask_mc.modality_mc["depth"], abs=1e-9
+    )
 
 
 @pytest.mark.parametrize(
@@ -161,6 +218,7 @@ def test_depth_formats_agree(client, scene, scene_files) -> None:
     ]
     assert all(r["mode"] == "fused" for r in results)
     boxes = [[o["box"] for o in r["objects"]] for r in results]
+    assert boxes[0], "equal because all three are empty would prove nothing"
     assert boxes[0] == boxes[1] == boxes[2]
 
 
@@ -172,10 +230,14 @@ def test_depth_scale_field(client, scene, scene_files) -> None:
     ).json()
     assert b["thresholds"]["depth_scale"] == 0.01
     assert b["mode"] == "fused"
+    assert a["objects"] and b["objects"]
     assert len(a["objects"]) == pytest.approx(len(b["objects"]), abs=2)
 
 
-def test_threshold_fields(client, scene_files) -> None:
+def test_threshold_fields(make_client, scene_files) -> None:
+    # The MC thresholds decide pick safety under the "mc" safety policy (the default "risk"
+    # policy judges by the calibrated risk instead).
+    client = make_client(safety_policy="mc")
     body = post(
         client,
         {"score_threshold": "0.9", "mc_threshold": "1.0", "mc_box_threshold": "0"},
@@ -183,6 +245,7 @@ def test_threshold_fields(client, scene_files) -> None:
     ).json()
     assert body["thresholds"]["score"] == 0.9
     assert body["thresholds"]["mc_mask"] == 1.0
+    assert body["objects"]
     for o in body["objects"]:
         assert o["score"] >= 0.9
         if o["mc"]["mask"] < 1.0:

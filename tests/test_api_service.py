@@ -51,8 +51,9 @@ def test_metrics_change_as_requests_arrive(client, scene_files) -> None:
     assert d("mmrnet_request_duration_seconds_count", endpoint="/v1/segment") == 3
     assert d("mmrnet_stage_duration_seconds_count", stage="inference") == 2
     n_fused = d("mmrnet_objects_total", mode="fused")
+    assert n_fused > 0, "the fused request found nothing: the MC counts below would be 0 == 0"
     assert d("mmrnet_object_mc_score_count", kind="mask") == n_fused
-    assert d("mmrnet_image_mc_score_count", kind="box") == (1 if n_fused else 0)
+    assert d("mmrnet_image_mc_score_count", kind="box") == 1
     assert metric(after, "mmrnet_model_info") == 1
     assert metric(after, "mmrnet_requests_in_flight") >= 1  # the scrape itself
 
@@ -71,10 +72,12 @@ def test_opencv_threads_are_set_from_the_settings(make_client) -> None:
 
 def test_api_key(make_client, scene_files) -> None:
     c = make_client(api_key="s3cret")
-    for path in ("/v1/model", "/metrics", "/v1/requests", "/dashboard"):
+    for path in ("/v1/model", "/metrics", "/v1/requests", "/openapi.json", "/docs", "/redoc"):
         r = c.get(path)
         assert r.status_code == 401, path
         assert r.json()["error"]["code"] == "unauthorized"
+    # The dashboard page holds no data: it opens in a browser and asks for the key itself.
+    assert c.get("/dashboard").status_code == 200
     r = c.post("/v1/segment", files=files_of(**scene_files))
     assert r.status_code == 401
     assert c.get("/healthz").status_code == 200
@@ -157,6 +160,7 @@ def test_request_window(make_client, scene, scene_files) -> None:
     gw = np.array(d["gate_weights"])
     assert gw.ndim == 3 and gw.shape[0] == 2
     np.testing.assert_allclose(gw.sum(axis=0), 1.0, atol=2e-3)
+    assert d["objects"]
     for o in d["objects"]:
         assert set(o["mc"]["mask_per_modality"]) == {"rgb", "depth"}
         assert "mask" not in o

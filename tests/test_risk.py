@@ -71,13 +71,23 @@ def test_features_from_mc() -> None:
     masks[0, :10, :10] = True
     masks[1, 20:30, 20:40] = True
     mc = mc_scores(boxes, masks, {"rgb": (boxes, masks), "depth": (boxes[:1], masks[:1])})
-    f = risk_features(np.array([0.9, 0.7]), boxes, masks.sum((1, 2)), mc, 60, 50)
+    f = risk_features(
+        scores=np.array([0.9, 0.7]),
+        boxes=boxes,
+        areas=masks.sum((1, 2)),
+        mask_confidence=np.array([0.95, 0.6]),
+        mask_uncertainty=np.array([0.1, 0.5]),
+        mc=mc,
+        width=60,
+        height=50,
+    )
     col = {name: f[:, i] for i, name in enumerate(FEATURES)}
     assert f.shape == (2, len(FEATURES))
     assert np.allclose(col["mc_mask_rgb"], 1.0) and np.allclose(col["mc_mask_depth"], [1, 0])
     assert np.allclose(col["mc_mask_disagreement"], [0, 1])
     assert np.allclose(col["touches_border"], [1, 0]) and np.allclose(col["compactness"], 1.0)
     assert np.allclose(col["objects_in_image"], 2)
+    assert np.allclose(col["mask_confidence"], [0.95, 0.6])
 
 
 def test_from_json_refuses_other_features() -> None:
@@ -86,3 +96,18 @@ def test_from_json_refuses_other_features() -> None:
     data["features"] = data["features"][::-1]
     with pytest.raises(ValueError, match="features"):
         RiskModel.from_json(data)
+
+
+def test_mask_quality_of_box_frame_probabilities() -> None:
+    from service.dataplane.postprocess import mask_quality
+
+    sure = np.zeros((28, 28), np.float32)
+    sure[4:20, 4:20] = 0.99
+    vague = np.full((28, 28), 0.45, np.float32)
+    empty = np.zeros((28, 28), np.float32)
+    confidence, uncertainty = mask_quality(np.stack([sure, vague, empty]))
+    assert np.allclose(confidence, [0.99, 0.0, 0.0])
+    assert np.allclose(uncertainty, [0.0, 1.0, 1.0])
+    # A pass without detections (an empty tote) has no masks at all.
+    confidence, uncertainty = mask_quality(np.zeros((0, 28, 28), np.float32))
+    assert confidence.shape == uncertainty.shape == (0,)

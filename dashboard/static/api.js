@@ -1,6 +1,12 @@
 // JSON and image requests to the service (shapes in docs/api.md), with the optional API key.
+//
+// The page itself opens without the key (a browser cannot add a header to a typed URL); every
+// data request sends it as X-API-Key. The key is kept in sessionStorage: it lasts while the
+// tab is open and is gone when it closes, instead of staying on the disk of a shared
+// control-room PC as localStorage would keep it.
 
 const KEY_STORAGE = "mmrnet.apiKey";
+localStorage.removeItem(KEY_STORAGE); // where earlier versions of the dashboard kept it
 
 export class AuthRequired extends Error {}
 
@@ -13,12 +19,16 @@ export class HttpError extends Error {
 }
 
 export function setApiKey(key) {
-  if (key) localStorage.setItem(KEY_STORAGE, key);
-  else localStorage.removeItem(KEY_STORAGE);
+  if (key) sessionStorage.setItem(KEY_STORAGE, key);
+  else sessionStorage.removeItem(KEY_STORAGE);
+}
+
+export function hasApiKey() {
+  return Boolean(sessionStorage.getItem(KEY_STORAGE));
 }
 
 function headers() {
-  const key = localStorage.getItem(KEY_STORAGE);
+  const key = sessionStorage.getItem(KEY_STORAGE);
   return key ? { "X-API-Key": key } : {};
 }
 

@@ -1,7 +1,7 @@
 // MMRNet reliability dashboard: polls the service's request window (docs/api.md) and renders
 // KPIs, sensor health, charts, the gallery and the selected request.
 
-import { api, AuthRequired, setApiKey } from "./api.js";
+import { api, AuthRequired, hasApiKey, setApiKey } from "./api.js";
 import { createGateCharts, createTimeCharts } from "./charts.js";
 import {
   renderDetail, renderGallery, renderHealth, renderKpis, setStatus, showBanner,
@@ -89,7 +89,9 @@ async function poll() {
   } catch (err) {
     if (err instanceof AuthRequired) {
       document.getElementById("keyform").hidden = false;
+      document.getElementById("keyerror").hidden = !hasApiKey(); // a key was sent: wrong one
       setStatus("API key needed", "warn");
+      document.getElementById("apikey").focus();
     } else {
       setStatus("offline", "error");
       showBanner(`cannot reach the service: ${err.message}`);

@@ -14,6 +14,7 @@ from fastapi import FastAPI, Request
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
 from starlette.exceptions import HTTPException as StarletteHTTPException
+from starlette.requests import ClientDisconnect
 
 from service.dataplane.errors import (
     CorruptInputError,
@@ -92,6 +93,27 @@ class RequestTimeoutError(ServiceError):
     code = "timeout"
 
 
+class UploadTimeoutError(ServiceError):
+    """The body did not arrive in time or arrived too slowly (408: the client's fault, so it
+    is told apart from the server's 504)."""
+
+    code = "upload_timeout"
+
+
+class ClientGoneError(ServiceError):
+    """The client closed the connection before its answer: counted as 499 (nginx's "client
+    closed request"), not as a server error, and its queued work is skipped."""
+
+    code = "client_disconnected"
+
+
+class OutOfMemoryError(ServiceError):
+    """An allocation failed while serving the request: a transient lack of server memory, so
+    503 + Retry-After rather than a 500 and a traceback."""
+
+    code = "out_of_memory"
+
+
 # The one table from error classes to HTTP status: the HTTP layer's own errors and the
 # dataplane's (domain) errors. The most specific class of an error decides.
 HTTP_STATUS: dict[type[Exception], int] = {
@@ -105,6 +127,9 @@ HTTP_STATUS: dict[type[Exception], int] = {
     OverloadedError: 503,
     NotReadyError: 503,
     RequestTimeoutError: 504,
+    UploadTimeoutError: 408,
+    ClientGoneError: 499,
+    OutOfMemoryError: 503,
     DataplaneError: 400,
     InputError: 400,
     CorruptInputError: 400,
@@ -154,6 +179,26 @@ def install_error_handlers(app: FastAPI) -> None:
             error_body(code, str(exc.detail)),
             status_code=exc.status_code,
             headers=getattr(exc, "headers", None),
+        )
+
+    @app.exception_handler(ClientDisconnect)
+    async def _client_gone(request: Request, _: ClientDisconnect) -> JSONResponse:
+        # Nobody reads this answer; it gives the metrics their 499, and the log no traceback.
+        log.info("client went away during %s %s", request.method, request.url.path)
+        return JSONResponse(
+            error_body(ClientGoneError.code, "client disconnected"),
+            status_code=HTTP_STATUS[ClientGoneError],
+        )
+
+    @app.exception_handler(MemoryError)
+    async def _no_memory(request: Request, _: MemoryError) -> JSONResponse:
+        # A specific handler (unlike the catch-all below) runs inside the app, so the error
+        # is answered here and never reaches the server as an unhandled exception.
+        log.warning("out of memory during %s %s", request.method, request.url.path)
+        return JSONResponse(
+            error_body(OutOfMemoryError.code, "the server ran out of memory; retry later"),
+            status_code=HTTP_STATUS[OutOfMemoryError],
+            headers={"Retry-After": "5"},
         )
 
     @app.exception_handler(Exception)

@@ -2,22 +2,20 @@
 
 from __future__ import annotations
 
-import asyncio
 import math
+from contextlib import aclosing
 from dataclasses import dataclass
 
 from starlette.datastructures import UploadFile
-from starlette.exceptions import HTTPException as StarletteHTTPException
-from starlette.formparsers import MultiPartException
+from starlette.formparsers import MultiPartException, MultiPartParser
 from starlette.requests import Request
 
 from service.api.errors import (
     BadInputError,
-    PayloadTooLargeError,
-    RequestTimeoutError,
     UnprocessableInputError,
     UnsupportedMediaError,
 )
+from service.api.uploads import BodyReader
 from service.contract import MODALITIES, Modality
 from service.dataplane.result import SegmentParams
 from service.settings import Settings
@@ -31,6 +29,7 @@ VALUE_FIELDS = (
     "include_unimodal",
 )
 _TRUE, _FALSE = {"1", "true", "yes", "on"}, {"0", "false", "no", "off", ""}
+VALUE_MAX_BYTES = 1024  # a number or a flag; anything longer is not one of our fields
 
 
 @dataclass(frozen=True)
@@ -38,28 +37,6 @@ class SegmentForm:
     rgb: bytes | None
     depth: bytes | None
     params: SegmentParams
-
-
-async def read_body(request: Request, limit: int, deadline: float) -> bytes:
-    """The whole body, refusing more than ``limit`` bytes as soon as it is exceeded."""
-    declared = request.headers.get("content-length")
-    if declared and declared.isdigit() and int(declared) > limit:
-        raise PayloadTooLargeError(
-            f"upload of {declared} bytes exceeds the limit of {limit} bytes",
-            code="upload_too_large",
-        )
-    body = bytearray()
-    try:
-        async with asyncio.timeout_at(deadline):
-            async for chunk in request.stream():
-                body += chunk
-                if len(body) > limit:
-                    raise PayloadTooLargeError(
-                        f"upload exceeds the limit of {limit} bytes", code="upload_too_large"
-                    )
-    except TimeoutError:
-        raise RequestTimeoutError("upload not received within the per-request time limit") from None
-    return bytes(body)
 
 
 def _float(name: str, raw: str, lo: float, hi: float, lo_open: bool = False) -> float:
@@ -76,28 +53,30 @@ def _float(name: str, raw: str, lo: float, hi: float, lo_open: bool = False) -> 
 
 
 async def parse_segment_form(
-    request: Request, settings: Settings, model_threshold: float, deadline: float
+    request: Request, settings: Settings, model_threshold: float, body: BodyReader
 ) -> SegmentForm:
-    """Validate the form: known fields only, each at most once, files as files."""
+    """Read ``body`` into the form and validate it: known fields only, each at most once,
+    files as files. The body streams into the parser (no copy of it is ever held whole)."""
     ctype = request.headers.get("content-type", "")
     if not ctype.lower().startswith("multipart/form-data"):
         raise UnsupportedMediaError(
             f"expected multipart/form-data with parts rgb and/or depth, got {ctype or 'none'!r}",
             code="expected_multipart",
         )
-    body = await read_body(request, settings.max_upload_bytes, deadline)
-
-    async def receive() -> dict:
-        return {"type": "http.request", "body": body, "more_body": False}
-
+    body.check_declared()
     try:
-        form = await Request(request.scope, receive).form(
-            max_files=len(FILE_FIELDS) + 1, max_fields=len(VALUE_FIELDS) + 1
-        )
-    except (StarletteHTTPException, MultiPartException) as exc:
-        detail = getattr(exc, "detail", None) or getattr(exc, "message", str(exc))
+        async with aclosing(body.chunks()) as chunks:
+            parser = MultiPartParser(
+                request.headers,
+                chunks,
+                max_files=len(FILE_FIELDS) + 1,
+                max_fields=len(VALUE_FIELDS) + 1,
+                max_part_size=VALUE_MAX_BYTES,
+            )
+            form = await parser.parse()
+    except MultiPartException as exc:
         raise BadInputError(
-            f"malformed multipart body: {detail}", code="malformed_multipart"
+            f"malformed multipart body: {exc.message}", code="malformed_multipart"
         ) from None
     try:
         items = form.multi_items()

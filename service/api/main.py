@@ -18,13 +18,18 @@ import cv2
 from fastapi import Depends, FastAPI
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
+from service.api import memory
 from service.api.deps import require_api_key
 from service.api.errors import install_error_handlers
 from service.api.limiter import Limiter
 from service.api.metrics import Metrics
-from service.api.routes import dashboard, health, metrics, model, requests, segment
+from service.api.overlays import OverlayCache
+from service.api.protocol import ConnectionLimitMiddleware
+from service.api.routes import dashboard, docs, health, metrics, model, requests, segment
 from service.api.state import AppState
+from service.api.uploads import UploadBudget
 from service.dataplane.window import RequestWindow
+from service.inference.risk import load_risk_model
 from service.inference.session import ModelLoadError, OnnxModel
 from service.settings import Settings, get_settings
 
@@ -66,6 +71,7 @@ async def lifespan(app: FastAPI) -> AsyncIterator[None]:
     cv2.setNumThreads(state.settings.opencv_threads)
     try:
         state.model = await asyncio.to_thread(load_model, state.settings)
+        state.risk = await asyncio.to_thread(load_risk_model, state.settings)
         info = state.model.info
         state.metrics.model_info.labels(info.name, info.version, info.variant).set(1)
         state.ready = True
@@ -126,17 +132,33 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         summary="RGB-D instance segmentation with multimodal consistency scores",
         version="1",
         lifespan=lifespan,
+        # Served by routes/docs.py instead, behind the API key when one is set.
+        docs_url=None,
+        redoc_url=None,
+        openapi_url=None,
     )
     app.state.mmrnet = AppState(
         settings=settings,
         metrics=metrics_,
-        limiter=Limiter(settings.max_concurrency, settings.max_queue, settings.retry_after_s),
+        limiter=Limiter(
+            settings.max_concurrency,
+            settings.max_queue,
+            settings.retry_after_s,
+            settings.request_timeout_s,
+        ),
         window=RequestWindow(settings.request_window),
+        uploads=UploadBudget(settings.max_upload_bytes_in_flight, settings.retry_after_s),
+        overlays=OverlayCache(settings.overlay_cache_bytes),
     )
+    memory.configure_allocator()  # process-wide: large freed buffers go back to the OS
     install_error_handlers(app)
     app.include_router(health.router)
+    # The dashboard page and its static files hold no data: a browser opens them without the
+    # key, and the page's key form sends it with every data request (dashboard/static/api.js).
+    app.include_router(dashboard.router)
     protected = [Depends(require_api_key)]
-    for r in (segment.router, model.router, requests.router, metrics.router, dashboard.router):
+    for r in (segment.router, model.router, requests.router, metrics.router, docs.router):
         app.include_router(r, dependencies=protected)
+    app.add_middleware(ConnectionLimitMiddleware, retry_after_s=settings.retry_after_s)
     app.add_middleware(ObservabilityMiddleware, metrics=metrics_)
     return app

@@ -12,10 +12,11 @@ from pydantic import BaseModel
 from service.contract import Condition, Modality
 from service.dataplane import postprocess
 from service.dataplane.result import ObjectResult, SegmentParams, SegmentResult
-from service.dataplane.safety import DegradedPolicy
+from service.dataplane.safety import DegradedPolicy, PickPolicy, SafetyPolicy
 from service.dataplane.window import WindowEntry
 from service.inference.session import ModelInfo
 from service.perception.consistency import MCScores
+from service.perception.risk import RiskModel
 from service.perception.sensor_health import Health, Status
 from service.settings import Settings
 
@@ -103,6 +104,7 @@ class SegmentObject(BaseModel):
     area: int  # mask pixels
     mask: RLE
     mc: ObjectMC | None  # null outside fused mode
+    risk: float | None  # calibrated P(bad detection); null outside fused mode or with policy mc
     pick_safe: bool
     reasons: list[str]
 
@@ -115,6 +117,7 @@ class SegmentObject(BaseModel):
             area=o.area,
             mask=RLE.model_validate(o.rle),
             mc=ObjectMC.of(o.mc),
+            risk=o.risk,
             pick_safe=o.pick_safe,
             reasons=o.reasons,
         )
@@ -158,17 +161,21 @@ class ImageSize(BaseModel):
 
 class PickThresholds(BaseModel):
     score: float
+    safety_policy: SafetyPolicy
+    risk: float | None  # the operating point: unsafe at risk >= this (the "risk" policy)
     mc_mask: float
     mc_box: float
     degraded_policy: DegradedPolicy
 
     @classmethod
-    def of(cls, params: SegmentParams, degraded_policy: DegradedPolicy) -> Self:
+    def of(cls, params: SegmentParams, policy: PickPolicy) -> Self:
         return cls(
             score=params.score_threshold,
+            safety_policy=policy.safety_policy,
+            risk=policy.risk_threshold,
             mc_mask=params.mc_mask_threshold,
             mc_box=params.mc_box_threshold,
-            degraded_policy=degraded_policy,
+            degraded_policy=policy.degraded_policy,
         )
 
 
@@ -196,7 +203,7 @@ class SegmentResponse(BaseModel):
         without it (the body is built before the request's wall time is known) it stays empty
         until the route sets it."""
         r, p = result, result.params
-        pick = PickThresholds.of(p, r.degraded_policy)
+        pick = PickThresholds.of(p, r.policy)
         return cls(
             request_id=r.request_id,
             model=ModelRef.of(r.model),
@@ -231,7 +238,7 @@ class ModelResponse(BaseModel):
     ready: bool
 
     @classmethod
-    def of(cls, info: ModelInfo, s: Settings, ready: bool) -> Self:
+    def of(cls, info: ModelInfo, s: Settings, ready: bool, risk: RiskModel | None) -> Self:
         """What is loaded and the default thresholds in force."""
         return cls(
             name=info.name,
@@ -245,6 +252,8 @@ class ModelResponse(BaseModel):
             outputs=info.outputs,
             thresholds=Thresholds(
                 score=s.score_threshold if s.score_threshold is not None else info.score_threshold,
+                safety_policy=s.safety_policy,
+                risk=risk.threshold if risk is not None else None,
                 mc_mask=s.mc_mask_threshold,
                 mc_box=s.mc_box_threshold,
                 degraded_policy=s.degraded_policy,
@@ -312,6 +321,7 @@ class RequestObject(BaseModel):
     box: list[float]
     area: int
     mc: ObjectMC | None
+    risk: float | None
     pick_safe: bool
     reasons: list[str]
 
@@ -335,7 +345,7 @@ class RequestDetail(RequestSummary):
                 "health": ModalityHealth.of(r.health),
             },
             model=ModelRef.of(r.model),
-            thresholds=PickThresholds.of(r.params, r.degraded_policy),
+            thresholds=PickThresholds.of(r.params, r.policy),
             timings_ms=timings_ms(r.timings, e.latency_s),
             objects=[
                 RequestObject(
@@ -344,6 +354,7 @@ class RequestDetail(RequestSummary):
                     box=o.box,
                     area=o.area,
                     mc=ObjectMC.of(o.mc),
+                    risk=o.risk,
                     pick_safe=o.pick_safe,
                     reasons=o.reasons,
                 )

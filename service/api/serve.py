@@ -10,6 +10,7 @@ import logging
 import os
 import sys
 import tempfile
+from typing import Any
 
 from service.settings import Settings
 
@@ -81,6 +82,31 @@ def run(args: argparse.Namespace) -> int:
         port=settings.port,
         workers=settings.workers,
         log_level=settings.log_level,
-        timeout_graceful_shutdown=int(settings.shutdown_grace_s),
+        **uvicorn_options(settings),
     )
     return 0
+
+
+def uvicorn_options(settings: Settings) -> dict[str, Any]:
+    """The uvicorn options every server of the service runs with (``mmrnet serve``, the
+    tests' and benchmarks' loopback servers), so what is tested is what is deployed.
+
+    The protocol class adds the header timeout, JSON protocol errors and the connection
+    limit (``service/api/protocol.py``); its limits come from ``get_settings()`` in each
+    worker process, or from ``settings`` when they differ from it (in-process servers)."""
+    from service.api.protocol import ConnectionLimits, GuardedH11Protocol
+    from service.settings import get_settings
+
+    limits = ConnectionLimits.of(settings)
+    protocol = (
+        GuardedH11Protocol
+        if limits == ConnectionLimits.of(get_settings())
+        else GuardedH11Protocol.configured(limits)
+    )
+    return {
+        "http": protocol,
+        "timeout_keep_alive": settings.keepalive_timeout_s,
+        "timeout_graceful_shutdown": int(settings.shutdown_grace_s),
+        # h11's own bound on a request line + headers (16 KiB); larger is a JSON 400.
+        "h11_max_incomplete_event_size": 16 * 1024,
+    }

@@ -6,8 +6,11 @@ from dataclasses import dataclass
 
 from service.api.limiter import Limiter
 from service.api.metrics import Metrics
+from service.api.overlays import OverlayCache
+from service.api.uploads import UploadBudget
 from service.dataplane.model import SegmentationModel
 from service.dataplane.window import RequestWindow
+from service.perception.risk import RiskModel
 from service.settings import Settings
 
 
@@ -17,6 +20,9 @@ class AppState:
     metrics: Metrics
     limiter: Limiter
     window: RequestWindow
+    uploads: UploadBudget  # upload bytes in flight, all requests together
+    overlays: OverlayCache  # rendered overlay PNGs of the window
     model: SegmentationModel | None = None
+    risk: RiskModel | None = None  # the pick-risk model fitted with ``model``
     ready: bool = False  # loaded and warmed
     load_error: str | None = None

@@ -26,6 +26,7 @@ PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 JPEG_MAGIC = b"\xff\xd8\xff"
 NPY_MAGIC = b"\x93NUMPY"
 TIFF_MAGICS = (b"II*\x00", b"MM\x00*")
+NPY_KINDS = "buif"  # numeric dtypes; decode_depth then takes uint16 and float
 
 
 def sniff(data: bytes) -> str | None:
@@ -104,7 +105,12 @@ def _check_pixels(width: int, height: int, max_pixels: int, part: str) -> None:
 
 
 def _imdecode(data: bytes, part: str) -> np.ndarray:
-    img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED)
+    try:
+        img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED)
+    except cv2.error as exc:  # a codec that refuses the data instead of returning None
+        raise CorruptInputError(
+            f"{part}: image data cannot be decoded: {exc.err}", code=f"{part}_corrupt"
+        ) from exc
     if img is None:
         raise CorruptInputError(
             f"{part}: image data cannot be decoded (truncated or corrupt)", code=f"{part}_corrupt"
@@ -242,6 +248,10 @@ def decode_depth(
 
 
 def _load_npy(data: bytes, max_pixels: int) -> np.ndarray:
+    """A ``.npy`` depth map, checked from its header before any allocation: numeric, [H, W]
+    or [H, W, 1], within the pixel limit, and exactly as many data bytes as the header
+    declares. The array is a view of ``data`` (no copy); ``np.load`` instead allocates what
+    the header asks for, and a 100-byte header can ask for terabytes."""
     buf = io.BytesIO(data)
     try:
         version = np.lib.format.read_magic(buf)
@@ -250,25 +260,34 @@ def _load_npy(data: bytes, max_pixels: int) -> np.ndarray:
             if version == (1, 0)
             else np.lib.format.read_array_header_2_0
         )
-        shape, _, dtype = read(buf)
-    except (ValueError, SyntaxError, EOFError) as exc:
+        shape, fortran_order, dtype = read(buf)
+    except Exception as exc:  # numpy's parser of <= 10 kB of header text raises many kinds
+        # (ValueError, SyntaxError, tokenize.TokenError, ...); each means a broken header.
         raise CorruptInputError(
             f"depth: malformed .npy header: {exc}", code="depth_corrupt"
         ) from exc
-    if dtype.hasobject:
-        raise UnusableInputError("depth: .npy holds Python objects", code="depth_wrong_bit_depth")
-    if len(shape) not in (2, 3):
+    if dtype.kind not in NPY_KINDS or dtype.hasobject or dtype.subdtype is not None:
         raise UnusableInputError(
-            f"depth: .npy has shape {shape}; expected [H, W]", code="depth_wrong_channels"
+            f"depth: .npy holds {dtype.str} values; a numeric array is required (float metres)",
+            code="depth_wrong_bit_depth",
         )
-    _check_pixels(shape[1], shape[0], max_pixels, Modality.DEPTH)
-    buf.seek(0)
-    try:
-        return np.load(buf, allow_pickle=False)
-    except (ValueError, OSError, EOFError) as exc:
+    if not (len(shape) == 2 or (len(shape) == 3 and shape[2] == 1)):
+        raise UnusableInputError(
+            f"depth: .npy has shape {shape}; expected [H, W] (or [H, W, 1])",
+            code="depth_wrong_channels",
+        )
+    height, width = shape[0], shape[1]
+    _check_pixels(width, height, max_pixels, Modality.DEPTH)
+    offset = buf.tell()
+    declared, received = height * width * dtype.itemsize, len(data) - offset
+    if declared != received:
         raise CorruptInputError(
-            f"depth: .npy data is truncated or corrupt: {exc}", code="depth_corrupt"
-        ) from exc
+            f"depth: .npy header declares {shape} {dtype.str} = {declared} data bytes but "
+            f"{received} were sent (truncated or corrupt)",
+            code="depth_corrupt",
+        )
+    flat = np.frombuffer(data, dtype=dtype, count=height * width, offset=offset)
+    return flat.reshape((height, width), order="F" if fortran_order else "C")
 
 
 def register_depth(depth: np.ndarray, frame: tuple[int, int], tolerance: float) -> np.ndarray:

@@ -25,6 +25,10 @@ class Detections:
     scores: np.ndarray  # float32 [N]
     rles: list[RLE]  # COCO compressed RLE at the upload size, counts as str
     areas: np.ndarray  # int64 [N] mask pixels
+    # From the box-frame mask probabilities: the mean probability over the mask (how sure the
+    # mask head is) and the share of its support that is neither clearly in nor out.
+    mask_confidence: np.ndarray  # float32 [N]
+    mask_uncertainty: np.ndarray  # float32 [N]
 
     def __len__(self) -> int:
         return len(self.scores)
@@ -51,8 +55,30 @@ def detections_at(
     boxes = (raw_boxes * np.array([sx, sy, sx, sy], np.float32)).astype(np.float32)
     np.clip(boxes[:, 0::2], 0, width, out=boxes[:, 0::2])
     np.clip(boxes[:, 1::2], 0, height, out=boxes[:, 1::2])
-    rles, areas = masks_to_rles(raw_boxes, pass_output.masks[keep], height, width, scale)
-    return Detections(boxes, pass_output.scores[keep].astype(np.float32), rles, areas)
+    probs = pass_output.masks[keep]
+    rles, areas = masks_to_rles(raw_boxes, probs, height, width, scale)
+    confidence, uncertainty = mask_quality(probs)
+    return Detections(
+        boxes, pass_output.scores[keep].astype(np.float32), rles, areas, confidence, uncertainty
+    )
+
+
+def mask_quality(probs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(mean probability inside the mask, uncertain share of the support) per box-frame mask.
+
+    Inside is p > 0.5, the support p > 0.2, uncertain 0.2 < p < 0.8; a mask with no support
+    gives 0 and 1.
+    """
+    if len(probs) == 0:
+        return np.zeros(0, np.float32), np.zeros(0, np.float32)
+    probs = np.asarray(probs, np.float32).reshape(len(probs), -1)
+    inside = probs > 0.5
+    support = probs > 0.2
+    uncertain = support & (probs < 0.8)
+    n_in, n_support = inside.sum(axis=1), support.sum(axis=1)
+    confidence = np.where(n_in > 0, (probs * inside).sum(axis=1) / np.maximum(n_in, 1), 0.0)
+    uncertainty = np.where(n_support > 0, uncertain.sum(axis=1) / np.maximum(n_support, 1), 1.0)
+    return confidence.astype(np.float32), uncertainty.astype(np.float32)
 
 
 def consistency(fused: Detections, unimodal: Mapping[Modality, Detections]) -> MCScores:

@@ -8,7 +8,7 @@ import numpy as np
 
 from service.contract import Condition, Modality
 from service.dataplane.postprocess import Detections, ObjectMC
-from service.dataplane.safety import DegradedPolicy
+from service.dataplane.safety import PickPolicy
 from service.inference.session import ModelInfo
 from service.perception.consistency import RLE, MCScores
 from service.perception.sensor_health import Health
@@ -35,6 +35,7 @@ class ObjectResult:
     area: int
     rle: RLE
     mc: ObjectMC | None  # None outside fused mode
+    risk: float | None  # calibrated P(bad detection); None outside fused mode or without a model
     pick_safe: bool
     reasons: list[str]
 
@@ -48,10 +49,11 @@ class SegmentResult:
     height: int
     health: dict[Modality, Health]
     params: SegmentParams
-    degraded_policy: DegradedPolicy
+    policy: PickPolicy  # the safety and degraded-mode policies the objects were judged by
     objects: list[ObjectResult]
     unimodal: dict[Modality, Detections]  # filled in fused mode
     mc: MCScores | None
+    risk_features: np.ndarray | None  # [n_objects, len(risk.FEATURES)] in fused mode
     gate_weights: np.ndarray | None
     background: np.ndarray  # uint8 [h, w, 3] RGB at model size, for the overlay
     timings: dict[str, float] = field(default_factory=dict)  # seconds per stage

@@ -1,4 +1,9 @@
-"""Pick safety: why an object is not safe to pick (MC thresholds, the degraded-mode policy)."""
+"""Pick safety: why an object is not safe to pick.
+
+With both modalities, one of two policies: ``risk`` (the default) compares the object's
+calibrated pick risk with the model's operating point; ``mc`` compares its mask and box MC with
+thresholds. With one modality there is no MC and no risk: the degraded-mode policy decides.
+"""
 
 from __future__ import annotations
 
@@ -10,11 +15,13 @@ from service.contract import Condition
 from service.dataplane.postprocess import ObjectMC
 
 DegradedPolicy = Literal["unsafe", "score"]
+SafetyPolicy = Literal["risk", "mc"]
 
 # Order of severity: the first reason of an object is its primary reason (metrics label).
 REASON_ORDER: tuple[str, ...] = (
     "degraded_mode",
     "degraded_low_score",
+    "risk_above_threshold",
     "mc_mask_below_threshold",
     "mc_box_below_threshold",
 )
@@ -24,6 +31,8 @@ REASON_ORDER: tuple[str, ...] = (
 class PickPolicy:
     """The thresholds one request is judged by."""
 
+    safety_policy: SafetyPolicy
+    risk_threshold: float | None  # risk at or above this: unsafe (the "risk" policy)
     mc_mask_threshold: float  # mask MC below this: unsafe
     mc_box_threshold: float  # box MC below this: unsafe
     # One modality (no MC): "unsafe" marks every object unsafe; "score" keeps objects whose
@@ -33,13 +42,21 @@ class PickPolicy:
 
 
 def decide_safety(
-    condition: Condition, score: float, mc: ObjectMC | None, policy: PickPolicy
+    condition: Condition,
+    score: float,
+    mc: ObjectMC | None,
+    risk: float | None,
+    policy: PickPolicy,
 ) -> list[str]:
     """Reasons an object is not pick-safe (empty: safe)."""
     if condition is not Condition.FUSED or mc is None:
         if policy.degraded_policy == "score":
             return [] if score >= policy.degraded_score_threshold else ["degraded_low_score"]
         return ["degraded_mode"]
+    if policy.safety_policy == "risk":
+        if risk is None or policy.risk_threshold is None:
+            raise ValueError("the risk policy needs a risk model")
+        return ["risk_above_threshold"] if risk >= policy.risk_threshold else []
     reasons = []
     if mc.mask < policy.mc_mask_threshold:
         reasons.append("mc_mask_below_threshold")

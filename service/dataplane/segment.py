@@ -19,12 +19,17 @@ from service.dataplane.postprocess import consistency, detections_at, object_mc
 from service.dataplane.result import ObjectResult, SegmentParams, SegmentResult
 from service.dataplane.safety import PickPolicy, decide_safety
 from service.dataplane.timing import StageTimer
+from service.perception.risk import RiskModel, risk_features
 from service.settings import Settings
 
 
-def pick_policy(params: SegmentParams, settings: Settings) -> PickPolicy:
-    """The request's MC thresholds with the service's degraded-mode policy."""
+def pick_policy(
+    params: SegmentParams, settings: Settings, risk_model: RiskModel | None
+) -> PickPolicy:
+    """The service's safety and degraded-mode policies with the request's MC thresholds."""
     return PickPolicy(
+        safety_policy=settings.safety_policy,
+        risk_threshold=risk_model.threshold if risk_model is not None else None,
         mc_mask_threshold=params.mc_mask_threshold,
         mc_box_threshold=params.mc_box_threshold,
         degraded_policy=settings.degraded_policy,
@@ -39,8 +44,12 @@ def run_segment(
     rgb_bytes: bytes | None,
     depth_bytes: bytes | None,
     request_id: str,
+    risk_model: RiskModel | None = None,
 ) -> SegmentResult:
-    """Decode, check sensors, run the model's passes, score MC and decide pick safety.
+    """Decode, check sensors, run the model's passes, score MC and risk, decide pick safety.
+
+    ``risk_model`` gives every fused-mode object its calibrated pick risk; the "risk" safety
+    policy needs it.
 
     Raises an ``InputError`` for input that cannot be used (``no_modality`` without either
     part, ``NoUsableModalityError`` when neither passes its checks).
@@ -93,12 +102,31 @@ def run_segment(
 
     with t("consistency"):
         mc = consistency(fused, uni) if fused_mode else None
-        policy = pick_policy(params, settings)
+    with t("risk"):
+        features = (
+            risk_features(
+                scores=fused.scores,
+                boxes=fused.boxes,
+                areas=fused.areas,
+                mask_confidence=fused.mask_confidence,
+                mask_uncertainty=fused.mask_uncertainty,
+                mc=mc,
+                width=width,
+                height=height,
+            )
+            if mc is not None
+            else None
+        )
+        risks = (
+            risk_model.risk(features) if features is not None and risk_model is not None else None
+        )
+        policy = pick_policy(params, settings, risk_model)
         objects = []
         for k in range(len(fused)):
             mc_k = object_mc(mc, k) if mc is not None else None
             score = float(fused.scores[k])
-            reasons = decide_safety(condition, score, mc_k, policy)
+            risk = float(risks[k]) if risks is not None else None
+            reasons = decide_safety(condition, score, mc_k, risk, policy)
             objects.append(
                 ObjectResult(
                     id=k,
@@ -107,6 +135,7 @@ def run_segment(
                     area=int(fused.areas[k]),
                     rle=fused.rles[k],
                     mc=mc_k,
+                    risk=None if risk is None else round(risk, 4),
                     pick_safe=not reasons,
                     reasons=reasons,
                 )
@@ -120,10 +149,11 @@ def run_segment(
         height=height,
         health=health,
         params=params,
-        degraded_policy=settings.degraded_policy,
+        policy=policy,
         objects=objects,
         unimodal=uni,
         mc=mc,
+        risk_features=features,
         gate_weights=out.gate_weights,
         background=background,
         timings=t.times,

@@ -25,6 +25,8 @@ from service.perception.consistency import MCScores
 FORMAT = "mmrnet-risk-1"
 FEATURES: tuple[str, ...] = (
     "score",
+    "mask_confidence",  # mean mask probability inside the mask
+    "mask_uncertainty",  # share of the mask's support that is neither clearly in nor out
     "mc_box",
     "mc_mask",
     "mc_box_rgb",
@@ -46,17 +48,21 @@ TREE_ARRAYS = ("feature", "threshold", "left", "right", "value")
 
 
 def risk_features(
+    *,
     scores: np.ndarray,
     boxes: np.ndarray,
     areas: np.ndarray,
+    mask_confidence: np.ndarray,
+    mask_uncertainty: np.ndarray,
     mc: MCScores,
     width: int,
     height: int,
 ) -> np.ndarray:
     """The ``FEATURES`` of every fused object, float64 [N, len(FEATURES)].
 
-    ``boxes`` xyxy and ``areas`` (mask pixels) at the upload size ``width`` x ``height``; ``mc``
-    the MC scores of these objects (both modalities).
+    ``boxes`` xyxy and ``areas`` (mask pixels) at the upload size ``width`` x ``height``; the
+    mask head's confidence and uncertainty per object; ``mc`` the MC scores of these objects
+    (both modalities).
     """
     n = len(scores)
     boxes = np.asarray(boxes, np.float64).reshape(n, 4)
@@ -77,6 +83,8 @@ def risk_features(
 
     columns = {
         "score": np.asarray(scores, np.float64),
+        "mask_confidence": np.asarray(mask_confidence, np.float64),
+        "mask_uncertainty": np.asarray(mask_uncertainty, np.float64),
         "mc_box": box.object_mc,
         "mc_mask": mask.object_mc,
         "mc_box_rgb": box.per_modality["rgb"],

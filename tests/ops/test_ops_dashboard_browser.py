@@ -1,17 +1,27 @@
 """The reliability dashboard in a real headless Chromium (Debian's, driven by Playwright)
 against the real running service: no console errors, a posted request appears in the gallery,
-the charts update, its detail and gate heatmaps render; screenshot in test-artifacts/."""
+the charts update, its detail and gate heatmaps render; screenshot in test-artifacts/. With an
+API key, the key form lets a browser in."""
 
 from __future__ import annotations
 
 import shutil
+import sys
 import uuid
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
+import httpx
 import pytest
-from ops_live import LiveService, Sample, post_segment
+from ops_live import (
+    LiveService,
+    Sample,
+    free_port,
+    post_segment,
+    running_server,
+    service_env,
+)
 
 REPO = Path(__file__).resolve().parents[2]
 ARTIFACTS = REPO / "test-artifacts"
@@ -140,3 +150,75 @@ def test_dashboard_static_assets_are_served(live_service: LiveService) -> None:
     ):
         status, body = http_get(f"{live_service.url}{path}")
         assert status == 200 and body, path
+
+
+def test_dashboard_key_form(browser: Any, model_path: Path, sample: Sample, tmp_path: Path) -> None:
+    """With MMRNET_API_KEY set, the page opens in a browser (which cannot add a header to a
+    typed URL), asks for the key, refuses a wrong one, keeps the right one in sessionStorage
+    for this tab only and sends it with every data request."""
+    key = f"dash-{uuid.uuid4().hex[:12]}"
+    port = free_port()
+    url = f"http://127.0.0.1:{port}"
+    command = [sys.executable, "-m", "service.cli", "serve", "--model", str(model_path)]
+    command += ["--host", "127.0.0.1", "--port", str(port)]
+    env = service_env(MMRNET_API_KEY=key)
+    with running_server(
+        "keyed service", command, f"{url}/readyz", tmp_path / "log", 180, REPO, env
+    ):
+        r = httpx.post(
+            f"{url}/v1/segment", files=sample.multipart(), headers={"X-API-Key": key}, timeout=60
+        )
+        assert r.status_code == 200, r.text[:300]
+        request_id = r.json()["request_id"]
+        context = browser.new_context(viewport={"width": 1400, "height": 1000})
+        page = context.new_page()
+        problems: list[str] = []
+        page.on("pageerror", lambda exc: problems.append(f"page error: {exc}"))
+        page.on(
+            "console",
+            lambda m: (
+                problems.append(f"console.{m.type}: {m.text}")
+                if m.type == "error" and "401" not in m.text
+                else None
+            ),
+        )
+        page.on(
+            "response",
+            lambda r: (
+                problems.append(f"HTTP {r.status}: {r.url}")
+                if r.status >= 400 and not (r.status == 401 and "/v1/" in r.url)
+                else None
+            ),
+        )
+        page.goto(f"{url}/dashboard", wait_until="load", timeout=30_000)
+        form = page.locator("[data-testid=keyform]")
+        form.wait_for(state="visible", timeout=20_000)
+        assert page.locator("#status").inner_text() == "API key needed"
+
+        page.fill("[data-testid=apikey]", "not-the-key")
+        page.click("[data-testid=apikey-submit]")
+        page.locator("[data-testid=keyerror]").wait_for(state="visible", timeout=20_000)
+
+        page.fill("[data-testid=apikey]", key)
+        page.click("[data-testid=apikey-submit]")
+        page.wait_for_function(
+            "document.getElementById('status').textContent === 'live'", timeout=20_000
+        )
+        assert form.is_hidden()
+        card = page.locator(f'[data-testid=gallery-card][data-id="{request_id}"]')
+        card.wait_for(timeout=20_000)
+        page.wait_for_function(  # the overlay is fetched with the header too
+            f"""document.querySelector('[data-id="{request_id}"] img')?.naturalWidth > 0""",
+            timeout=20_000,
+        )
+        assert page.evaluate("sessionStorage.getItem('mmrnet.apiKey')") == key
+        assert page.evaluate("localStorage.getItem('mmrnet.apiKey')") is None
+        context.close()
+        assert problems == []
+
+        # A new browser session starts without the key.
+        other = browser.new_context()
+        fresh = other.new_page()
+        fresh.goto(f"{url}/dashboard", wait_until="load", timeout=30_000)
+        fresh.locator("[data-testid=keyform]").wait_for(state="visible", timeout=20_000)
+        other.close()

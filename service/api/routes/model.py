@@ -13,4 +13,4 @@ router = APIRouter(tags=["model"])
 @router.get("/v1/model", response_model=ModelResponse)
 async def model_info(state: StateDep, model: ModelDep) -> ModelResponse:
     """Name, version, variant, input size, I/O signature and default thresholds."""
-    return ModelResponse.of(model.info, state.settings, state.ready)
+    return ModelResponse.of(model.info, state.settings, state.ready, state.risk)

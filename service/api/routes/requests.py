@@ -3,14 +3,16 @@
 from __future__ import annotations
 
 import asyncio
-from typing import Annotated
+from functools import partial
+from typing import Annotated, Any
 
 from fastapi import APIRouter, Query, Response
 
 from service.api.deps import StateDep
-from service.api.errors import NotFoundError
-from service.api.schemas import RequestDetail, RequestList, RequestSummary
-from service.dataplane.overlay import render_result
+from service.api.errors import NotFoundError, OverloadedError
+from service.api.overlays import key_of
+from service.api.schemas import ErrorResponse, RequestDetail, RequestList, RequestSummary
+from service.dataplane import overlay
 from service.dataplane.window import WindowEntry
 
 router = APIRouter(tags=["requests"])
@@ -39,7 +41,12 @@ async def list_requests(
     )
 
 
-@router.get("/v1/requests/{request_id}", response_model=RequestDetail)
+_NOT_FOUND: dict[int | str, dict[str, Any]] = {
+    404: {"model": ErrorResponse, "description": "`request_not_found`: not in the window"}
+}
+
+
+@router.get("/v1/requests/{request_id}", response_model=RequestDetail, responses=_NOT_FOUND)
 async def get_request(state: StateDep, request_id: str) -> RequestDetail:
     """One request in full: objects with MC per modality and reasons, gate weights."""
     return RequestDetail.from_entry(_entry(state, request_id))
@@ -48,11 +55,29 @@ async def get_request(state: StateDep, request_id: str) -> RequestDetail:
 @router.get(
     "/v1/requests/{request_id}/overlay.png",
     response_class=Response,
-    responses={200: {"content": {"image/png": {}}}},
+    responses={
+        200: {"content": {"image/png": {}}},
+        **_NOT_FOUND,
+        503: {"model": ErrorResponse, "description": "`queue_full`, `would_time_out`"},
+        504: {"model": ErrorResponse, "description": "`timeout`"},
+    },
 )
 async def request_overlay(state: StateDep, request_id: str) -> Response:
-    """The overlay PNG of a request in the window."""
+    """The overlay PNG of a request in the window (rendered once, then cached)."""
     entry = _entry(state, request_id)
-    # Off the event loop: decoding masks and drawing take a few ms.
-    png = await asyncio.to_thread(render_result, entry.result)
+    settings = state.settings
+
+    async def render() -> bytes:
+        # Like a segment request: admitted by the limiter, run in its pool, under the time
+        # limit (four parallel renders of 4096x3072 overlays once took 20-30 s and 800 MB).
+        try:
+            state.limiter.admit()
+        except OverloadedError as exc:
+            state.metrics.rejected.labels(exc.code).inc()
+            raise
+        deadline = asyncio.get_running_loop().time() + settings.request_timeout_s
+        job = partial(overlay.render_result, entry.result, settings.overlay_max_side)
+        return await state.limiter.run(job, deadline, measure=False)
+
+    png = await state.overlays.get_or_render(key_of(entry), render)
     return Response(png, media_type="image/png")

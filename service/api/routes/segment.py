@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from functools import partial
 from typing import Any
 
 from fastapi import APIRouter, Request, Response
@@ -25,12 +26,14 @@ _FORM: dict[str, Any] = {
                         "rgb": {
                             "type": "string",
                             "format": "binary",
-                            "description": "PNG or JPEG, 8-bit, 3 channels",
+                            "description": "PNG or JPEG, 8-bit, 3 channels (RGB or RGBA; "
+                            "greyscale: 422 rgb_wrong_channels)",
                         },
                         "depth": {
                             "type": "string",
                             "format": "binary",
-                            "description": "16-bit PNG (mm), .npy float32 (m) or float TIFF (m)",
+                            "description": "16-bit PNG (mm), .npy float32 [H, W] (m) or float "
+                            "TIFF (m); single channel",
                         },
                         "score_threshold": {"type": "number", "minimum": 0, "maximum": 1},
                         "mc_threshold": {
@@ -52,8 +55,32 @@ _FORM: dict[str, Any] = {
         },
     }
 }
+# Every status the two endpoints answer, with the codes behind it (docs/api.md has the table):
+# the schema alone cannot say that an image must have 3 channels or 16 bits.
+_WHY: dict[int, str] = {
+    400: "Damaged input: `rgb_corrupt`, `depth_corrupt` (truncated, undecodable, a .npy whose "
+    "header declares more data than was sent), `rgb_empty`, `depth_empty`, "
+    "`malformed_multipart`.",
+    401: "`unauthorized`: MMRNET_API_KEY is set and the request lacks it.",
+    408: "`upload_timeout` (body not received within MMRNET_UPLOAD_TIMEOUT_S) or "
+    "`upload_too_slow` (below MMRNET_UPLOAD_MIN_BYTES_PER_S after the grace period).",
+    413: "`upload_too_large` (MMRNET_MAX_UPLOAD_BYTES), `too_many_pixels` (from the image "
+    "header, MMRNET_MAX_PIXELS).",
+    415: "`expected_multipart`, `rgb_unsupported_format` (not PNG/JPEG), "
+    "`depth_unsupported_format` (not 16-bit PNG, .npy or TIFF).",
+    422: "Well-formed but unusable: `rgb_wrong_channels` (greyscale, e.g. a 1x1 grey PNG), "
+    "`rgb_wrong_bit_depth`, `depth_wrong_bit_depth` (not 16-bit / numeric), "
+    "`depth_wrong_channels` (not [H, W] or [H, W, 1]), `depth_not_finite`, `depth_negative`, "
+    "`size_mismatch`, `no_modality`, `no_usable_modality`, `unknown_field`, "
+    "`duplicate_field`, `not_a_file`, `invalid_field`.",
+    503: "Retry after `Retry-After` seconds: `queue_full`, `would_time_out` (the work ahead "
+    "would not let it finish in MMRNET_REQUEST_TIMEOUT_S), `uploads_busy` "
+    "(MMRNET_MAX_UPLOAD_BYTES_IN_FLIGHT), `out_of_memory`, `too_many_connections`, "
+    "`model_not_ready`.",
+    504: "`timeout`: the pipeline ran past MMRNET_REQUEST_TIMEOUT_S.",
+}
 _ERRORS: dict[int | str, dict[str, Any]] = {
-    c: {"model": ErrorResponse} for c in (400, 401, 413, 415, 422, 503, 504)
+    c: {"model": ErrorResponse, "description": why} for c, why in _WHY.items()
 }
 
 
@@ -79,11 +106,14 @@ async def segment(
 async def segment_overlay(
     request: Request, state: StateDep, _: ModelDep, request_id: RequestIdDep
 ) -> Response:
-    """The same inputs; a PNG back: fused red, RGB-only yellow, depth-only green, unsafe marked."""
-    result, png, _elapsed = await handle_segment(
-        request, state, request_id, "overlay", render_result
-    )
+    """The same inputs; a PNG back: fused red, RGB-only yellow, depth-only green, unsafe marked
+    (longer side at most MMRNET_OVERLAY_MAX_SIDE)."""
+    render = partial(render_result, max_side=state.settings.overlay_max_side)
+    result, png, _elapsed = await handle_segment(request, state, request_id, "overlay", render)
     headers = {
+        # The id in the request window (the client's X-Request-Id unless another request
+        # already holds it), for GET /v1/requests/{id}.
+        "X-MMRNet-Request-Id": result.request_id,
         "X-MMRNet-Mode": result.mode.value,
         "X-MMRNet-Objects": str(len(result.objects)),
         "X-MMRNet-Unsafe": str(result.n_unsafe),
