@@ -1,0 +1,104 @@
+"""Per-detection evidence and labels, collected by running the service's own dataplane.
+
+Each scene's RGB and depth files go through ``service.dataplane.segment.run_segment`` exactly as
+an upload would (decode, sensor health, preprocessing, the ONNX model, paste, RLE, MC), so the
+features the risk model is fitted on are the ones the service computes. A fused detection is
+labelled bad when its best mask IoU with any ground-truth object is below ``GOOD_IOU``.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+from pycocotools import mask as mask_utils
+
+from service.dataplane.model import SegmentationModel
+from service.dataplane.result import SegmentParams, SegmentResult
+from service.dataplane.segment import run_segment
+from service.perception.masks import rle_for_pycocotools
+from service.perception.risk import FEATURES
+from service.settings import Settings
+
+GOOD_IOU = 0.5
+
+
+@dataclass(frozen=True)
+class Evidence:
+    """Fused detections of a split: features, labels, the image each came from, baselines."""
+
+    features: np.ndarray  # float64 [N, len(FEATURES)]
+    bad: np.ndarray  # bool [N]: best mask IoU with ground truth < GOOD_IOU
+    image_ids: np.ndarray  # int [N]
+    best_iou: np.ndarray  # float64 [N]
+
+    def column(self, name: str) -> np.ndarray:
+        return self.features[:, FEATURES.index(name)]
+
+    @classmethod
+    def concat(cls, parts: list[Evidence]) -> Evidence:
+        fields = cls.__dataclass_fields__
+        return cls(*(np.concatenate([getattr(p, f) for p in parts]) for f in fields))
+
+
+def default_params(settings: Settings, model_threshold: float) -> SegmentParams:
+    """The parameters of a request that sets none of its own."""
+    threshold = settings.score_threshold
+    return SegmentParams(
+        score_threshold=model_threshold if threshold is None else threshold,
+        mc_mask_threshold=settings.mc_mask_threshold,
+        mc_box_threshold=settings.mc_box_threshold,
+        depth_scale=None,
+        include_unimodal=False,
+    )
+
+
+def best_ious(result: SegmentResult, truth: list[dict]) -> np.ndarray:
+    """Best mask IoU of each fused object with any ground-truth mask (0 without truth)."""
+    if not result.objects:
+        return np.zeros(0)
+    if not truth:
+        return np.zeros(len(result.objects))
+    detected = [rle_for_pycocotools(o.rle) for o in result.objects]
+    gt = [rle_for_pycocotools(a["segmentation"]) for a in truth]
+    iou = np.asarray(mask_utils.iou(detected, gt, [0] * len(gt)), np.float64)
+    return iou.reshape(len(detected), len(gt)).max(axis=1)
+
+
+def collect(
+    model: SegmentationModel,
+    root: Path,
+    settings: Settings,
+    limit: int | None = None,
+    progress: bool = True,
+) -> Evidence:
+    """Run every scene of the split at ``root`` through the dataplane; fused-mode objects only."""
+    from tqdm import tqdm
+
+    coco = json.loads((root / "annotations.json").read_text())
+    images = sorted(coco["images"], key=lambda im: im["id"])[:limit]
+    truth: dict[int, list[dict]] = {im["id"]: [] for im in images}
+    for ann in coco["annotations"]:
+        if ann["image_id"] in truth:
+            truth[ann["image_id"]].append(ann)
+    params = default_params(settings, model.info.score_threshold)
+    parts = []
+    for image in tqdm(images, desc=f"risk evidence {root.name}", disable=not progress):
+        result = run_segment(
+            model,
+            settings,
+            params,
+            (root / image["file_name"]).read_bytes(),
+            (root / image["depth_file_name"]).read_bytes(),
+            request_id=f"{root.name}-{image['id']}",
+        )
+        if result.risk_features is None or not result.objects:
+            continue  # not fused mode (a sensor check failed), or nothing detected
+        iou = best_ious(result, truth[image["id"]])
+        x = result.risk_features
+        parts.append(Evidence(x, iou < GOOD_IOU, np.full(len(x), image["id"]), iou))
+    if not parts:
+        raise ValueError(f"{root}: no fused detections to collect")
+    return Evidence.concat(parts)

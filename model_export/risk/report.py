@@ -1,0 +1,77 @@
+"""Markdown and figures for the pick-risk and silent-fault results (docs/study/)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+
+def _f(v: float | None, fmt: str = ".2f") -> str:
+    return "n/a" if v is None else format(v, fmt)
+
+
+SWEEP_HEAD = """# Silent sensor faults
+
+`{command}`
+
+{scenes} scenes of `{data}`, each sent clean and under every fault below as PNG uploads through
+the service's dataplane (health check, MC, pick risk and verdicts as served). AUROC: how well
+a low image-level mask MC (overall, and the faulted modality's S_m) tells faulted frames from
+clean ones, against a low mean detection confidence; 0.5 is chance. *Bad passed*: bad
+detections (best mask IoU with ground truth < 0.5) that pick_safe still passes, under the
+service's policy and under the MC-threshold policy.
+
+Clean: mask AP {clean_ap:.1f}; pick_safe passes {clean_pass:.0%} of bad detections.
+
+| fault | severity | caught by health | mask AP | bad passed (service / MC) \
+| AUROC image MC | AUROC S_m of the faulted modality | AUROC confidence |
+|---|---|---|---|---|---|---|---|
+"""
+
+
+def render_sweep(result: dict[str, Any], out: Path) -> None:
+    """OUT.md (a table per fault and severity) and OUT.png (AUROC, MC against confidence)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    clean = result["clean"]
+    lines = [
+        SWEEP_HEAD.format(
+            command=result.get("command", ""),
+            scenes=result["scenes"],
+            data=result["data"],
+            clean_ap=clean["mask_ap"],
+            clean_pass=clean["bad_passed_service"],
+        )
+    ]
+    labels, mc_auc, sm_auc, conf_auc = [], [], [], []
+    for name, fault in result["faults"].items():
+        for severity, r in fault["severities"].items():
+            lines.append(
+                f"| {name} | {severity} | {r['caught_by_health']:.0%} | {r['mask_ap']:.1f} | "
+                f"{r['bad_passed_service']:.0%} / {r['bad_passed_mc']:.0%} | "
+                f"{_f(r['auroc_image_mc'])} | {_f(r['auroc_modality_mc'])} | "
+                f"{_f(r['auroc_confidence'])} |\n"
+            )
+            labels.append(f"{name}\n{severity}")
+            mc_auc.append(r["auroc_image_mc"] or 0.5)
+            sm_auc.append(r["auroc_modality_mc"] or 0.5)
+            conf_auc.append(r["auroc_confidence"] or 0.5)
+    out.with_suffix(".md").write_text("".join(lines))
+    fig, ax = plt.subplots(figsize=(max(10, len(labels) * 0.45), 4.5))
+    x = range(len(labels))
+    width = 0.28
+    ax.bar([i - width for i in x], mc_auc, width, label="image mask MC")
+    ax.bar(list(x), sm_auc, width, label="S_m of the faulted modality")
+    ax.bar([i + width for i in x], conf_auc, width, label="mean confidence")
+    ax.axhline(0.5, color="grey", lw=0.8, ls="--")
+    ax.set_xticks(list(x), labels, rotation=90, fontsize=7)
+    ax.set_ylabel("AUROC: faulted vs clean frames")
+    ax.set_ylim(0.3, 1.0)
+    ax.legend(fontsize=8)
+    ax.set_title("Silent faults: what flags a faulty frame")
+    fig.tight_layout()
+    fig.savefig(out.with_suffix(".png"), dpi=100)
+    plt.close(fig)

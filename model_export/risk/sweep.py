@@ -1,0 +1,196 @@
+"""``mmrnet fault-sweep``: silent sensor faults through the service's dataplane, measured.
+
+    mmrnet fault-sweep --onnx models/mmrnet_default.onnx --data data/test-novel --limit 60 \\
+        --out docs/study/silent_faults
+
+Every scene is sent clean and under each silent fault (``silent_faults.SILENT_FAULTS``) at each
+severity, as PNG bytes through ``run_segment``, so the health check, MC, risk and pick-safety
+verdicts are the service's own. Per fault and severity it measures: how often the health check
+caught it anyway, fused mask AP, how many bad detections pick_safe still passes (risk and MC
+policies), and how well image-level MC (overall and the faulted modality's S_m) separates
+faulted frames from clean ones (AUROC), against mean detection confidence doing the same.
+Writes OUT.json, OUT.md and OUT.png.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import io
+import json
+from collections import defaultdict
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+
+from model_export.data.augment import SceneArrays
+from model_export.risk.collect import GOOD_IOU, best_ious, default_params
+from model_export.risk.silent_faults import SILENT_FAULTS
+from service.contract import Condition, Modality
+from service.dataplane.model import SegmentationModel
+from service.dataplane.result import SegmentResult
+from service.dataplane.segment import run_segment
+from service.perception.risk import RiskModel
+from service.settings import Settings
+
+
+def scene_bytes(scene: SceneArrays) -> tuple[bytes, bytes]:
+    """The scene as the uploads a camera would send: RGB PNG, 16-bit millimetre depth PNG."""
+    ok_rgb, rgb = cv2.imencode(".png", cv2.cvtColor(scene.rgb, cv2.COLOR_RGB2BGR))
+    mm = np.nan_to_num(scene.depth_m, nan=0.0, posinf=0.0, neginf=0.0) * 1000.0
+    ok_depth, depth = cv2.imencode(".png", np.clip(np.rint(mm), 0, 65535).astype(np.uint16))
+    assert ok_rgb and ok_depth
+    return rgb.tobytes(), depth.tobytes()
+
+
+def frame_record(result: SegmentResult, truth: list[dict], mc_threshold: float) -> dict[str, Any]:
+    """What one answer says about its frame and its objects."""
+    fused = result.mode is Condition.FUSED and result.mc is not None
+    iou = best_ious(result, truth)
+    bad = iou < GOOD_IOU
+    scores = np.array([o.score for o in result.objects])
+    mc_mask = np.array([o.mc.mask if o.mc else np.nan for o in result.objects])
+    record: dict[str, Any] = {
+        "fused": fused,
+        "mean_confidence": float(scores.mean()) if len(scores) else 0.0,
+        "objects": len(scores),
+        "bad": int(bad.sum()),
+        "bad_passed_service": int(
+            sum(o.pick_safe for o, b in zip(result.objects, bad, strict=True) if b)
+        ),
+        "bad_passed_mc": int(((mc_mask >= mc_threshold) & bad).sum()) if fused else 0,
+        "coco": [
+            {"score": o.score, "segmentation": o.rle, "category_id": 1} for o in result.objects
+        ],
+    }
+    if fused and result.mc is not None:
+        mask = result.mc.mask
+        record["image_mc"] = mask.image_mc if mask.image_mc is not None else 0.0
+        for m in Modality:
+            value = mask.modality_mc.get(m)
+            record[f"s_{m.value}"] = value if value is not None else 0.0
+    return record
+
+
+def mask_ap(root: Path, image_ids: list[int], records: list[dict[str, Any]]) -> float:
+    """COCO mask AP (x100) of the records' detections against the split's ground truth."""
+    from pycocotools.coco import COCO
+    from pycocotools.cocoeval import COCOeval
+
+    with contextlib.redirect_stdout(io.StringIO()):
+        gt = COCO(str(root / "annotations.json"))
+        results = [
+            {**det, "image_id": image_id}
+            for image_id, record in zip(image_ids, records, strict=True)
+            for det in record["coco"]
+        ]
+        if not results:
+            return 0.0
+        evaluation = COCOeval(gt, gt.loadRes(results), "segm")
+        evaluation.params.imgIds = image_ids
+        evaluation.evaluate()
+        evaluation.accumulate()
+        evaluation.summarize()
+    return float(evaluation.stats[0] * 100)
+
+
+def separation(clean: list[dict], faulted: list[dict], key: str) -> float | None:
+    """AUROC of a low ``key`` for telling faulted frames from clean ones (both fused)."""
+    from sklearn.metrics import roc_auc_score
+
+    pairs = [(0, r[key]) for r in clean if key in r] + [(1, r[key]) for r in faulted if key in r]
+    labels = [p[0] for p in pairs]
+    if len(set(labels)) < 2:
+        return None
+    return float(roc_auc_score(labels, [-p[1] for p in pairs]))
+
+
+def summarise(root: Path, ids: list[int], clean: list[dict], faulted: list[dict], m: Modality):
+    bad = sum(r["bad"] for r in faulted)
+    fused = [r for r in faulted if r["fused"]]
+    return {
+        "caught_by_health": 1.0 - len(fused) / max(len(faulted), 1),
+        "mask_ap": mask_ap(root, ids, faulted),
+        "bad_detections": bad,
+        "bad_passed_service": sum(r["bad_passed_service"] for r in faulted) / max(bad, 1),
+        "bad_passed_mc": sum(r["bad_passed_mc"] for r in fused) / max(bad, 1),
+        "auroc_image_mc": separation(clean, fused, "image_mc"),
+        "auroc_modality_mc": separation(clean, fused, f"s_{m.value}"),
+        "auroc_confidence": separation([r for r in clean if r["fused"]], fused, "mean_confidence"),
+    }
+
+
+def sweep(
+    model: SegmentationModel,
+    risk: RiskModel | None,
+    root: Path,
+    settings: Settings,
+    limit: int | None,
+    seed: int,
+) -> dict[str, Any]:
+    from tqdm import tqdm
+
+    from model_export.data.dataset import BinPickingDataset
+
+    dataset = BinPickingDataset(root, limit=limit)
+    params = default_params(settings, model.info.score_threshold)
+    truth: dict[int, list[dict]] = dataset.annotations
+    ids = [im["id"] for im in dataset.images]
+    records: dict[tuple[str, float], list[dict]] = defaultdict(list)
+    jobs = [("clean", 0.0)] + [(f.name, s) for f in SILENT_FAULTS.values() for s in f.severities]
+    for index in tqdm(range(len(dataset)), desc="fault sweep"):
+        raw = dataset.load_raw(index)
+        for name, severity in jobs:
+            rng = np.random.default_rng((seed, index, jobs.index((name, severity))))
+            scene = raw if name == "clean" else SILENT_FAULTS[name].apply(raw, rng, severity)
+            result = run_segment(
+                model, settings, params, *scene_bytes(scene), f"sweep-{index}", risk
+            )
+            records[(name, severity)].append(
+                frame_record(result, truth[ids[index]], settings.mc_mask_threshold)
+            )
+    clean = records[("clean", 0.0)]
+    out: dict[str, Any] = {
+        "data": str(root),
+        "scenes": len(dataset),
+        "clean": summarise(root, ids, clean, clean, Modality.RGB) | {"auroc_image_mc": None},
+        "faults": {},
+    }
+    for fault in SILENT_FAULTS.values():
+        out["faults"][fault.name] = {
+            "modality": fault.modality.value,
+            "severities": {
+                fault.description.format(s=s): summarise(
+                    root, ids, clean, records[(fault.name, s)], fault.modality
+                )
+                for s in fault.severities
+            },
+        }
+    return out
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--onnx", required=True, type=Path, help="the exported model")
+    parser.add_argument("--data", required=True, type=Path, help="a split (mmrnet sim layout)")
+    parser.add_argument("--out", required=True, type=Path, help="OUT.json, OUT.md, OUT.png")
+    parser.add_argument("--limit", type=int, default=60, help="scenes to use")
+    parser.add_argument("--seed", type=int, default=0)
+
+
+def run(args: argparse.Namespace) -> int:
+    from model_export.risk.report import render_sweep
+    from service.inference.risk import load_risk_model
+    from service.inference.session import OnnxModel
+
+    settings = Settings(model_path=args.onnx)
+    model = OnnxModel(args.onnx, settings.intra_op_threads, settings.inter_op_threads)
+    risk = load_risk_model(settings)
+    result = sweep(model, risk, args.data, settings, args.limit, args.seed)
+    result["command"] = args.command_line
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    args.out.with_suffix(".json").write_text(json.dumps(result, indent=1) + "\n")
+    render_sweep(result, args.out)
+    print(f"wrote {args.out}.json, .md and .png")
+    return 0
