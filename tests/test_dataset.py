@@ -96,3 +96,17 @@ def test_reader_resizes_to_the_model_size() -> None:
     sample = BinPickingDataset(SAMPLE, size=(120, 160))[0]
     assert sample.rgb.shape == (3, 120, 160) and sample.masks.shape[1:] == (120, 160)
     assert sample.depth.min() >= 0.0 and sample.depth.max() <= 1.0
+
+
+def test_a_scene_without_objects_is_a_sample_with_no_targets(tmp_path: Path) -> None:
+    """An empty tote (every object out of view) is a valid training scene, not a crash."""
+    src, out = tmp_path / "mgn", tmp_path / "out"
+    metagraspnet_fixture(src)
+    assert main(["convert-metagraspnet", "--src", str(src), "--out", str(out)]) == 0
+    coco = json.loads((out / "annotations.json").read_text())
+    first = coco["images"][0]["id"]
+    coco["annotations"] = [a for a in coco["annotations"] if a["image_id"] != first]
+    (out / "annotations.json").write_text(json.dumps(coco))
+    sample = BinPickingDataset(out, (40, 60))[0]
+    assert sample.image_id == first
+    assert sample.boxes.shape == (0, 4) and sample.masks.shape == (0, 40, 60)

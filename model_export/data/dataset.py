@@ -88,7 +88,7 @@ class BinPickingDataset:
         scene = resize_scene(self.load_raw(index), self.size)
         if self.augmenter is not None:
             scene = self.augmenter(scene)
-        keep = scene.masks.reshape(len(scene.masks), -1).sum(1) >= 4
+        keep = scene.masks.sum(axis=(1, 2)) >= 4  # also for a scene with no objects
         masks = scene.masks[keep]
         materials = tuple(m for m, k in zip(scene.materials, keep, strict=True) if k)
         try:
