@@ -30,28 +30,29 @@ import numpy as np
 REPO = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(REPO))
 
-from model_export.data.dataset import BinPickingDataset  # noqa: E402
-from model_export.export import (  # noqa: E402
+from model_export.checkpoint.load import load_checkpoint  # noqa: E402
+from model_export.checkpoint.meta import (  # noqa: E402
     add_test_time_arguments,
-    export_onnx,
     test_time_overrides,
 )
+from model_export.data.dataset import BinPickingDataset  # noqa: E402
 from model_export.model import MMRNet  # noqa: E402
 from model_export.model.norm import GroupNorm  # noqa: E402
+from model_export.onnx_export import export_onnx  # noqa: E402
 from model_export.predict import OnnxPredictor, TorchPredictor  # noqa: E402
-from model_export.training import load_checkpoint  # noqa: E402
+from service.contract import CONDITIONS, Condition  # noqa: E402
 
-BOTH = np.array([1, 1], np.float32)
+PRESENCES = tuple(np.asarray(c.presence, np.float32) for c in CONDITIONS)
+BOTH = np.asarray(Condition.FUSED.presence, np.float32)
 TIMED_PER_ROUND = 2
-PRESENCES = (BOTH, np.array([1, 0], np.float32), np.array([0, 1], np.float32))
 
 
 def export_both(model: MMRNet, folder: Path, threads: int) -> tuple[OnnxPredictor, OnnxPredictor]:
     """The fused-only and the MC-scored (three-pass) export of ``model``, loaded."""
     folder.mkdir(parents=True, exist_ok=True)
     fused_path, mc_path = folder / "fused.onnx", folder / "mc.onnx"
-    export_onnx(model, fused_path, ("fused",), "bench", "0")
-    export_onnx(model, mc_path, ("fused", "rgb", "depth"), "bench", "0")
+    export_onnx(model, fused_path, (Condition.FUSED,), "bench", "0")
+    export_onnx(model, mc_path, CONDITIONS, "bench", "0")
     return OnnxPredictor(fused_path, threads), OnnxPredictor(mc_path, threads)
 
 
@@ -74,7 +75,7 @@ def main() -> None:
         # The same model with GroupNorm in torch's own export form (InstanceNormalization).
         with mock.patch.object(GroupNorm, "forward", torch.nn.GroupNorm.forward):
             fused_torch_gn, mc_torch_gn = export_both(model, Path(tmp) / "torch_gn", args.threads)
-        eager = TorchPredictor(model, passes=("fused",))
+        eager = TorchPredictor(model, conditions=(Condition.FUSED,))
         eager_mc = TorchPredictor(model)
         sample = BinPickingDataset(args.data, (c.input_height, c.input_width))[0]
         x = (sample.rgb, sample.depth)
@@ -103,7 +104,7 @@ def main() -> None:
                     t0 = time.perf_counter()
                     fn()
                     times[name].append(time.perf_counter() - t0)
-        n = len(mc(*x, BOTH).passes["fused"].scores)
+        n = len(mc(*x, BOTH).passes[Condition.FUSED].scores)
 
     med = {name: statistics.median(t) for name, t in times.items()}
     base = med["fused-only (onnxruntime)"]

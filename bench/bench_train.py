@@ -27,8 +27,8 @@ REPO = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(REPO))
 
 from model_export.model import ModelConfig, build_model  # noqa: E402
-from model_export.training import AugmentedView, collate  # noqa: E402
-from service.inference.session import PASS_PRESENCE  # noqa: E402
+from model_export.training.loop import AugmentedView, collate  # noqa: E402
+from service.contract import CONDITIONS  # noqa: E402
 
 STAGES = ("backbones", "fusion", "fpn", "rpn", "roi_heads")
 
@@ -136,7 +136,7 @@ def main() -> None:
     data = AugmentedView(args.data, (base.input_height, base.input_width), seed=0, limit=64)
     runners = [Runner(v, seed=0) for v in variants]
     # The dynamic-ensemble conditions in turn, so every variant sees the same mix.
-    presences = list(PASS_PRESENCE.values())
+    presences = [c.presence for c in CONDITIONS]
     print(f"CPU: {cpu_model()}; torch {torch.__version__}, {args.threads} threads")
     for round_ in range(args.rounds + 1):  # round 0 warms up and is not counted
         for runner in runners:

@@ -25,6 +25,7 @@ import cv2
 import numpy as np
 
 from model_export.data.augment import SceneArrays
+from service.contract import Modality
 
 SATURATION_GAIN = 8.0
 BLUR_SIGMA_PER_WIDTH = 1.0 / 80.0
@@ -37,7 +38,7 @@ class Fault:
     """One simulated fault: which sensor it hits, what it does, and the function doing it."""
 
     name: str
-    modality: str  # "rgb" or "depth"
+    modality: Modality  # the sensor it hits
     description: str
     apply: Callable[[SceneArrays, np.random.Generator], SceneArrays]
 
@@ -121,14 +122,22 @@ def _dropout(fraction: float) -> Callable[[SceneArrays, np.random.Generator], Sc
 FAULTS: dict[str, Fault] = {
     f.name: f
     for f in (
-        Fault("rgb_black", "rgb", "all-black colour frame", rgb_black),
-        Fault("rgb_saturated", "rgb", "over-exposed x8, clipped at 255", rgb_saturated),
-        Fault("rgb_blurred", "rgb", "defocus blur, sigma = width/80", rgb_blurred),
-        Fault("depth_zeroed", "depth", "depth reads 0 m everywhere", depth_zeroed),
-        Fault("depth_dropout_30", "depth", "30% of valid depth lost, in blobs", _dropout(0.3)),
-        Fault("depth_dropout_60", "depth", "60% of valid depth lost, in blobs", _dropout(0.6)),
-        Fault("depth_dropout_90", "depth", "90% of valid depth lost, in blobs", _dropout(0.9)),
-        Fault("depth_noise_x3", "depth", "axial depth noise x3 (sigma 3 k z^2)", depth_noise),
+        Fault("rgb_black", Modality.RGB, "all-black colour frame", rgb_black),
+        Fault("rgb_saturated", Modality.RGB, "over-exposed x8, clipped at 255", rgb_saturated),
+        Fault("rgb_blurred", Modality.RGB, "defocus blur, sigma = width/80", rgb_blurred),
+        Fault("depth_zeroed", Modality.DEPTH, "depth reads 0 m everywhere", depth_zeroed),
+        Fault(
+            "depth_dropout_30", Modality.DEPTH, "30% of valid depth lost, in blobs", _dropout(0.3)
+        ),
+        Fault(
+            "depth_dropout_60", Modality.DEPTH, "60% of valid depth lost, in blobs", _dropout(0.6)
+        ),
+        Fault(
+            "depth_dropout_90", Modality.DEPTH, "90% of valid depth lost, in blobs", _dropout(0.9)
+        ),
+        Fault(
+            "depth_noise_x3", Modality.DEPTH, "axial depth noise x3 (sigma 3 k z^2)", depth_noise
+        ),
     )
 }
 

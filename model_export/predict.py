@@ -1,28 +1,36 @@
 """One inference interface over eager torch models and exported ONNX files.
 
-Evaluation, the study and the parity test call a predictor as
+Evaluation, the study and the parity checks call a predictor as
 ``predictor(rgb [3, H, W], depth [1, H, W], presence [2]) -> ModelOutput`` and get, per
-pass, plain numpy detections: the service's own types, from the service's own ONNX runner.
+condition (``service.contract.Condition``), plain numpy detections: the service's own types,
+from the service's own ONNX runner.
 """
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
-from service.inference.session import PASSES, ModelOutput, OnnxModel, PassOutput
+from model_export.conditions import condition_of
+from service.contract import CONDITIONS, Condition
+from service.inference.session import ModelOutput, OnnxModel, PassOutput
+
+if TYPE_CHECKING:  # torch: not imported to run an ONNX file
+    from model_export.model import MMRNet
 
 
 class TorchPredictor:
     """Eager torch model; backbones run once and are shared by the requested passes."""
 
-    def __init__(self, model, passes: tuple[str, ...] = PASSES) -> None:
+    def __init__(self, model: MMRNet, conditions: Sequence[Condition | str] = CONDITIONS) -> None:
         import torch
 
         self.torch = torch
         self.model = model.eval()
-        self.passes = passes
+        self.conditions = tuple(condition_of(c) for c in conditions)
 
     def __call__(self, rgb: np.ndarray, depth: np.ndarray, presence: np.ndarray) -> ModelOutput:
         torch = self.torch
@@ -32,11 +40,11 @@ class TorchPredictor:
             pres = torch.from_numpy(presence.astype(np.float32))[None]
             features = self.model.extract(rgb_t, depth_t, pres)
             detections, gate_map = self.model.detect_passes(
-                features, pres, tuple(rgb.shape[-2:]), self.passes
+                features, pres, tuple(rgb.shape[-2:]), self.conditions
             )
         out = {
-            name: PassOutput(d["boxes"].numpy(), d["scores"].numpy(), d["masks"][:, 0].numpy())
-            for name, d in detections.items()
+            c: PassOutput(d["boxes"].numpy(), d["scores"].numpy(), d["masks"][:, 0].numpy())
+            for c, d in detections.items()
         }
         return ModelOutput(out, gate_map.numpy() if gate_map is not None else None)
 

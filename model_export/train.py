@@ -1,6 +1,6 @@
 """Train an MMRNet variant with dynamic ensemble learning.
 
-Every iteration draws one input condition (both, RGB only, depth only) and trains
+Every iteration draws one input condition (fused, RGB only, depth only) and trains
 with the other modality absent: its input is zeroed and its presence is 0
 (paper, Methodology 3.1). ``--no-dynamic-ensemble`` always trains with both, to
 reproduce the paper's ablation. Multi-GPU: launch under ``torchrun``; each
@@ -10,31 +10,16 @@ process trains on its shard through PyTorch DDP.
 from __future__ import annotations
 
 import argparse
-from dataclasses import dataclass, replace
 from pathlib import Path
 
-
-@dataclass(frozen=True)
-class Profile:
-    """A training schedule: how long, how big, how often to validate and checkpoint."""
-
-    steps: int
-    batch_size: int
-    lr: float
-    warmup: int
-    val_every: int
-    val_scenes: int
-    checkpoint_every: int
-    loader_workers: int
-
-
-PROFILES = {
-    # Sized for this project's 2-core CPU machine: ~0.6 s/step at 240x320.
-    "cpu": Profile(8000, 2, 3e-4, 300, 1000, 40, 100, 1),
-    "gpu": Profile(30000, 8, 6e-4, 1000, 2000, 100, 500, 6),
-    # A few iterations on tiny scenes: what CI runs.
-    "tiny": Profile(6, 2, 3e-4, 2, 3, 2, 3, 0),
-}
+from model_export.training.schedule import (
+    CONDITION_PROBS,
+    EMA_DECAY,
+    PROFILES,
+    SIZE,
+    TrainSettings,
+    train_settings,
+)
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -55,11 +40,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--condition-probs",
         type=float,
         nargs=3,
-        default=(1 / 3, 1 / 3, 1 / 3),
+        default=CONDITION_PROBS,
         metavar=("BOTH", "RGB", "DEPTH"),
         help="probabilities of the dynamic-ensemble conditions",
     )
-    parser.add_argument("--size", default="240x320", help="model input HxW")
+    parser.add_argument("--size", default=f"{SIZE[0]}x{SIZE[1]}", help="model input HxW")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--threads", type=int, default=2, help="torch CPU threads")
     parser.add_argument("--resume", action="store_true", help="continue from OUT/last.pt")
@@ -74,7 +59,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--ema-decay",
         type=float,
-        default=0.999,
+        default=EMA_DECAY,
         help="decay of the weight EMA that validation reports and export ships",
     )
     parser.add_argument(
@@ -82,26 +67,17 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
 
 
-def run(args: argparse.Namespace) -> int:
-    from model_export.training import Trainer, TrainSettings
-
-    profile = PROFILES[args.profile]
-    steps = args.steps or profile.steps
-    schedule = replace(
-        profile,
-        steps=steps,
-        batch_size=args.batch_size or profile.batch_size,
-        lr=args.lr or profile.lr,
-        warmup=min(profile.warmup, max(steps // 10, 1)),
-    )
+def settings_from_args(args: argparse.Namespace) -> TrainSettings:
     height, width = (int(v) for v in args.size.lower().split("x"))
-    settings = TrainSettings(
+    return train_settings(
         data=args.data,
         val=args.val,
         out=args.out,
         variant=args.variant,
         profile=args.profile,
-        schedule=schedule,
+        steps=args.steps,
+        batch_size=args.batch_size,
+        lr=args.lr,
         dynamic_ensemble=not args.no_dynamic_ensemble,
         condition_probs=tuple(args.condition_probs),
         size=(height, width),
@@ -114,5 +90,11 @@ def run(args: argparse.Namespace) -> int:
         init_from=args.init_from,
         ema_decay=args.ema_decay,
     )
-    Trainer(settings).fit()
+
+
+def run(args: argparse.Namespace) -> int:
+    # torch: imported by the command, not by `mmrnet --help`.
+    from model_export.training.loop import Trainer
+
+    Trainer(settings_from_args(args)).fit()
     return 0

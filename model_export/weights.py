@@ -1,6 +1,6 @@
 """Weights to warm-start training from: recovered from an ONNX export, or a compact file.
 
-Trainer checkpoints (``training.py``) hold optimizer and run state and are not committed; an
+Trainer checkpoints (``training.loop``) hold optimizer and run state and are not committed; an
 ONNX export is, but cannot be trained. ``recover_state_dict`` turns an export back into its
 ``state_dict`` (the bundled model's checkpoint is gone); ``save_weights`` writes weights alone,
 in float16, small enough to commit and safe to load (``torch.load(weights_only=True)``).
@@ -18,9 +18,11 @@ from unittest import mock
 import numpy as np
 import torch
 
+from model_export.card import card_segments
 from model_export.model import ModelConfig, build_model
 from model_export.model.fusion import SoftGateFusion
 from model_export.model.norm import GroupNorm
+from model_export.onnx_export import export_onnx
 
 FORMAT = "mmrnet-weights-1"
 StateDict = dict[str, torch.Tensor]
@@ -40,8 +42,6 @@ def recover_state_dict(onnx_path: str | Path, config: ModelConfig | Mapping[str,
     """
     import onnx
     from onnx import numpy_helper
-
-    from model_export.export import export_onnx
 
     config = config if isinstance(config, ModelConfig) else ModelConfig(**config)
     target = onnx.load(str(onnx_path))
@@ -216,7 +216,7 @@ def load_init_weights(path: str | Path) -> tuple[StateDict, dict[str, Any], dict
         config = ModelConfig(**config).to_dict()
         metadata = {
             "source": f"recovered from {path} ({origin})",
-            "segments": card.get("training", {}).get("segments") or _card_segment(card),
+            "segments": card_segments(card),
         }
         return recover_state_dict(path, config), config, metadata
     # Trainer checkpoints hold only tensors and plain values: weights_only loading works.
@@ -230,24 +230,3 @@ def load_init_weights(path: str | Path) -> tuple[StateDict, dict[str, Any], dict
         }
         return _float32(payload.get("ema", payload["model"])), payload["config"], metadata
     raise ValueError(f"{path}: neither a trainer checkpoint, a weights file nor an ONNX export")
-
-
-def _card_segment(card: Mapping[str, Any]) -> list[dict[str, Any]]:
-    """The one training segment a card from before segments were recorded describes."""
-    t = card.get("training")
-    if not t:
-        return []
-    train = t.get("data", {}).get("train", {})
-    return [
-        {
-            "command": t.get("command"),
-            "data": train.get("path"),
-            "data_seed": train.get("seed"),
-            "data_generator": train.get("generator"),
-            "train_scenes": t.get("train_scenes"),
-            "steps": t.get("steps"),
-            "batch_size": t.get("batch_size"),
-            "wall_time_s": t.get("wall_time_s"),
-            "hardware": t.get("hardware"),
-        }
-    ]

@@ -14,12 +14,13 @@ import pytest
 torch = pytest.importorskip("torch")
 pytest.importorskip("pybullet")
 
+from model_export.checkpoint.load import load_checkpoint  # noqa: E402
 from model_export.data.dataset import BinPickingDataset  # noqa: E402
-from model_export.evaluate import CONDITION_PRESENCE  # noqa: E402
-from model_export.export import export_onnx  # noqa: E402
+from model_export.evaluation import presence_of  # noqa: E402
+from model_export.onnx_export import export_onnx  # noqa: E402
 from model_export.predict import OnnxPredictor, TorchPredictor  # noqa: E402
-from model_export.training import load_checkpoint  # noqa: E402
 from service.cli import main  # noqa: E402
+from service.contract import CONDITIONS, Condition  # noqa: E402
 
 SIZE = "96x128"
 PARITY_THRESHOLD = 0.01  # low, so that even the barely trained model's RGB-off pass detects
@@ -48,7 +49,7 @@ def test_training_writes_checkpoint_metrics_and_curves(trained: dict[str, Path])
     assert [r["step"] for r in steps] == list(range(1, 41))
     assert all(np.isfinite(r["loss"]) for r in steps)
     # Dynamic ensemble draws every condition.
-    assert {r["condition"] for r in steps} == {"both", "rgb_only", "depth_only"}
+    assert {r["condition"] for r in steps} == set(CONDITIONS)
     assert any("val" in r for r in records)
     assert (run / "curves.png").stat().st_size > 0
     info = json.loads((run / "run.json").read_text())
@@ -87,12 +88,12 @@ def parity(trained: dict[str, Path]) -> tuple[TorchPredictor, OnnxPredictor, Bin
     return TorchPredictor(model), OnnxPredictor(path), BinPickingDataset(trained["data"], (96, 128))
 
 
-@pytest.mark.parametrize("condition", list(CONDITION_PRESENCE))
+@pytest.mark.parametrize("condition", CONDITIONS)
 def test_onnx_matches_eager_torch_on_generated_scenes(
-    parity: tuple[TorchPredictor, OnnxPredictor, BinPickingDataset], condition: str
+    parity: tuple[TorchPredictor, OnnxPredictor, BinPickingDataset], condition: Condition
 ) -> None:
     eager, onnx, dataset = parity
-    presence = CONDITION_PRESENCE[condition]
+    presence = presence_of(condition)
     compared = 0
     for i in range(len(dataset)):
         s = dataset[i]
@@ -136,8 +137,8 @@ def test_eval_writes_report_and_updates_the_card(trained: dict[str, Path]) -> No
     assert main(["eval", *args, "--card", str(card), "--score-threshold", "0.3"]) == 0
     report = json.loads((out / "eval.json").read_text())
     split = report["splits"]["train"]
-    assert set(split["ap"]) == {"both", "rgb_off", "depth_off"}
-    assert 0.0 <= split["ap"]["both"]["mask_ap"] <= 100.0
+    assert set(split["ap"]) == set(CONDITIONS)
+    assert 0.0 <= split["ap"]["fused"]["mask_ap"] <= 100.0
     assert (out / "eval.png").stat().st_size > 0
     evaluated = json.loads(card.read_text())
     assert evaluated["evaluation"]["splits"]["train"]["num_scenes"] == 4

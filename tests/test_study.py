@@ -17,15 +17,19 @@ import pytest
 
 from model_export.data.augment import SceneArrays
 from model_export.faults import FAULTS, apply_fault, valid_depth
-from model_export.study import (
-    VARIANTS,
+from model_export.study.result import StudyResult
+from model_export.study.statistics import (
     auroc,
     choose_threshold,
     flag_stats,
     reliability_bins,
     risk_coverage,
 )
+from model_export.study.variants import VARIANTS
+from service.contract import Condition
 from service.perception.sensor_health import check_depth, check_rgb
+
+REPO = Path(__file__).resolve().parent.parent
 
 
 # -- statistics ------------------------------------------------------------------------------------
@@ -263,7 +267,7 @@ def test_study_reports_missing_variants_as_not_trained(tiny: dict[str, Path]) ->
 def test_study_trains_a_missing_variant_with_the_reference_schedule(
     tiny: dict[str, Path],
 ) -> None:
-    from model_export.study import read_meta
+    from model_export.checkpoint.meta import read_meta
 
     runs = tiny["root"] / "runs"
     # the tiny run stands in for a finished same-schedule run; the bundled default is missing
@@ -292,8 +296,10 @@ def test_train_skips_default_and_takes_the_schedule_of_a_comparison_run(
     import argparse
     import os
 
-    import service.cli
-    from model_export import study
+    pytest.importorskip("torch")
+    from model_export.study import cli
+    from model_export.study import runs as study_runs
+    from model_export.study.options import StudyOptions
 
     runs = tmp_path / "runs"
     settings = {  # the bundled default's long schedule and a same-schedule run's short one
@@ -305,18 +311,26 @@ def test_train_skips_default_and_takes_the_schedule_of_a_comparison_run(
         path = runs / key / "last.pt"
         path.parent.mkdir(parents=True)
         path.touch()
-        old = path.stat().st_mtime - 2 * study.BUSY_RUN_S
+        old = path.stat().st_mtime - 2 * study_runs.BUSY_RUN_S
         os.utime(path, (old, old))
-    monkeypatch.setattr(study, "read_meta", lambda path: metas[path.parent.name])
-    calls: list[list[str]] = []
-    monkeypatch.setattr(service.cli, "main", lambda argv: calls.append(argv) or 0)
+    monkeypatch.setattr(study_runs, "read_meta", lambda path: metas[path.parent.name])
+    calls: list[object] = []
+
+    class Trainer:  # records what would be trained
+        def __init__(self, settings: object) -> None:
+            self.settings = settings
+
+        def fit(self) -> None:
+            calls.append(self.settings)
+
+    monkeypatch.setattr(study_runs, "Trainer", Trainer)
     parser = argparse.ArgumentParser()
-    study.add_arguments(parser)
+    cli.add_arguments(parser)
 
     def train(*present: str) -> dict[str, list[str]]:
         args = parser.parse_args(["--runs", str(runs), "--data-root", str(tmp_path / "data")])
         checkpoints = {k: runs / k / "last.pt" if k in present else None for k in VARIANTS}
-        return study.train_missing(args, checkpoints)
+        return study_runs.train_missing(StudyOptions.from_args(args), checkpoints)
 
     commands = train("default", "gated_nodel")
     assert "gated" in VARIANTS and set(commands) == set(VARIANTS) - {"default"}
@@ -346,40 +360,46 @@ def _method_study() -> dict:
     """gated_nodel and gated on one schedule; the bundled default contradicts every B claim."""
     return {
         "variants": {
-            "gated_nodel": _variant({"both": 50.0, "rgb_off": 1.0, "depth_off": 40.0}, 0.4),
-            "gated": _variant({"both": 49.0, "rgb_off": 40.0, "depth_off": 30.0}, 0.8),
-            "default": _variant({"both": 10.0, "rgb_off": 0.0, "depth_off": 10.0}, 0.1, 6000),
+            "gated_nodel": _variant({"fused": 50.0, "depth_only": 1.0, "rgb_only": 40.0}, 0.4),
+            "gated": _variant({"fused": 49.0, "depth_only": 40.0, "rgb_only": 30.0}, 0.8),
+            "default": _variant({"fused": 10.0, "depth_only": 0.0, "rgb_only": 10.0}, 0.1, 6000),
         }
     }
 
 
-def test_claims_are_generated_from_the_numbers() -> None:
-    from model_export.study import claims
+def _claims(study: dict) -> list:
+    from model_export.study.claims import claims
 
+    return claims(StudyResult.from_json(study))
+
+
+def test_claims_are_generated_from_the_numbers() -> None:
     study = _method_study()
-    verdicts = {c["id"]: c for c in claims(study)}
-    assert verdicts["B1"]["verdict"] == "matches" and "(2%)" in verdicts["B1"]["ours"]
-    assert verdicts["B3"]["verdict"] == "matches" and "(82%)" in verdicts["B3"]["ours"]
-    assert verdicts["B4"]["verdict"] == "differs"  # depth off keeps 61% < 80%
-    assert verdicts["B5"]["verdict"] == "matches" and verdicts["B6"]["verdict"] == "matches"
-    assert verdicts["B5"]["ours"] == "mask MC 80.0 vs 40.0"  # gated vs gated_nodel
-    assert verdicts["B2"]["verdict"] == "not measurable"  # concat not trained
-    study["variants"]["gated_nodel"]["splits"]["test"]["ap"]["rgb_off"]["mask_ap"] = 45.0
-    assert {c["id"]: c["verdict"] for c in claims(study)}["B1"] == "differs"
+    verdicts = {c.id: c for c in _claims(study)}
+    assert verdicts["B1"].verdict == "matches" and "(2%)" in verdicts["B1"].ours
+    assert verdicts["B3"].verdict == "matches" and "(82%)" in verdicts["B3"].ours
+    assert verdicts["B4"].verdict == "differs"  # depth off keeps 61% < 80%
+    assert verdicts["B5"].verdict == "matches" and verdicts["B6"].verdict == "matches"
+    assert verdicts["B5"].ours == "mask MC 80.0 vs 40.0"  # gated vs gated_nodel
+    assert verdicts["B2"].verdict == "not measurable"  # concat not trained
+    study["variants"]["gated_nodel"]["splits"]["test"]["ap"]["depth_only"]["mask_ap"] = 45.0
+    assert {c.id: c.verdict for c in _claims(study)}["B1"] == "differs"
     del study["variants"]["gated"]  # the bundled default never stands in for the method
-    verdicts = {c["id"]: c["verdict"] for c in claims(study)}
+    verdicts = {c.id: c.verdict for c in _claims(study)}
     assert {verdicts[k] for k in ("B3", "B4", "B5", "B6")} == {"not measurable"}
 
 
 def test_tables_compare_gated_and_show_default_as_an_extra_row() -> None:
-    from model_export.study import claims, render_report
+    from model_export.study.claims import claims
+    from model_export.study.report import render_report
 
     study = _method_study()
     study.update(generated="now", command="mmrnet study", hardware="CPU", wall_s=1.0,
                  score_threshold=0.5, service_default_mc_mask=0.7, requested=list(VARIANTS),
                  scenes={"test": 10})  # fmt: skip
-    study["claims"] = claims(study)
-    report = render_report(study)
+    result = StudyResult.from_json(study)
+    result.claims = claims(result)
+    report = render_report(result)
     table_a, table_b = _table(report, "Table A"), _table(report, "Table B")
     rows = [line.split(" | ")[0] for line in table_a if line.startswith("| ")][1:]  # no header
     comparison = ("rgb", "depth", "concat", "gated_nodel", "gated")
@@ -410,24 +430,66 @@ def test_concat_passes_are_truly_unimodal() -> None:
     rgb = rng.standard_normal((3, 64, 96)).astype(np.float32)
     depth = rng.random((1, 64, 96)).astype(np.float32)
     both = TorchPredictor(model)(rgb, depth, np.array([1, 1], np.float32))
-    fused_only = TorchPredictor(model, passes=("fused",))
-    for name, presence in (("depth", [0, 1]), ("rgb", [1, 0])):
-        direct = fused_only(rgb, depth, np.array(presence, np.float32)).passes["fused"]
+    fused_only = TorchPredictor(model, conditions=(Condition.FUSED,))
+    for name, presence in ((Condition.DEPTH_ONLY, [0, 1]), (Condition.RGB_ONLY, [1, 0])):
+        direct = fused_only(rgb, depth, np.array(presence, np.float32)).passes[Condition.FUSED]
         np.testing.assert_allclose(both.passes[name].scores, direct.scores, rtol=1e-5)
 
 
 def test_the_collapse_is_read_with_our_stronger_modality_off() -> None:
-    from model_export.study import _dominant_modality_sentence
+    from model_export.study.report import _dominant_modality_sentence as sentence
+
+    def _dominant_modality_sentence(study: dict) -> list[str]:
+        return sentence(StudyResult.from_json(study))
 
     study = _method_study()
     assert _dominant_modality_sentence(study) == []  # no single-modality baselines yet
-    study["variants"]["rgb"] = _variant({"both": 20.0, "rgb_off": 0.0, "depth_off": 20.0}, 0.5)
-    study["variants"]["depth"] = _variant({"both": 30.0, "rgb_off": 30.0, "depth_off": 0.0}, 0.5)
-    study["variants"]["concat"] = _variant({"both": 40.0, "rgb_off": 35.0, "depth_off": 8.0}, 0.5)
+    study["variants"]["rgb"] = _variant({"fused": 20.0, "depth_only": 0.0, "rgb_only": 20.0}, 0.5)
+    study["variants"]["depth"] = _variant({"fused": 30.0, "depth_only": 30.0, "rgb_only": 0.0}, 0.5)
+    study["variants"]["concat"] = _variant(
+        {"fused": 40.0, "depth_only": 35.0, "rgb_only": 8.0}, 0.5
+    )
     text = "\n".join(_dominant_modality_sentence(study))
     assert "depth is the stronger single modality" in text and "depth-only 30.0" in text
     # depth off: concat keeps 8/40, gated_nodel 40/50, gated 30/49
     assert "keep 20% (concat) and 80% (gated)" in text and "against 61% with dynamic" in text
-    study["variants"]["rgb"]["splits"]["test"]["ap"]["both"]["mask_ap"] = 35.0
+    study["variants"]["rgb"]["splits"]["test"]["ap"]["fused"]["mask_ap"] = 35.0
     text = "\n".join(_dominant_modality_sentence(study))
     assert "RGB is the stronger" in text and "keep 88% (concat) and 2% (gated)" in text
+
+
+# -- the committed study ----------------------------------------------------------------------
+# The condition words of the report before and after the one vocabulary (service.contract):
+# the only text a re-render of the committed study.json may change.
+CONDITION_WORDS = sorted(
+    {*(c.label for c in Condition), *(c.value for c in Condition), "both", "rgb_off",
+     "depth_off", "RGB off", "depth off", "RGB-off", "depth-off", "RGB-only", "depth-only"},
+    key=len,
+    reverse=True,
+)  # fmt: skip
+NUMBER = r"-?\d+(?:\.\d+)?"
+
+
+def _without_condition_words(line: str) -> str:
+    for word in CONDITION_WORDS:
+        line = line.replace(word, "")
+    return " ".join(line.split())
+
+
+def test_the_committed_study_json_renders_the_committed_report() -> None:
+    import re
+
+    from model_export.study.claims import claims
+    from model_export.study.report import render_report
+
+    saved = json.loads((REPO / "docs" / "study" / "study.json").read_text())
+    study = StudyResult.from_json(saved)  # the file still has the old condition keys
+    assert claims(study) == study.claims  # the same verdicts from the same numbers
+    rendered = render_report(study).splitlines()
+    committed = (REPO / "docs" / "study" / "report.md").read_text().splitlines()
+    assert len(rendered) == len(committed)
+    for new, old in zip(rendered, committed, strict=True):
+        assert re.findall(NUMBER, new) == re.findall(NUMBER, old), old
+        assert _without_condition_words(new) == _without_condition_words(old), old
+    # and the result survives its own JSON round trip
+    assert StudyResult.from_json(json.loads(json.dumps(study.to_json()))) == study

@@ -55,8 +55,8 @@ def test_weights_recovered_from_the_bundled_onnx_reproduce_it(one_thread, tmp_pa
     from onnx import numpy_helper
 
     from model_export.data.dataset import BinPickingDataset
-    from model_export.export import export_onnx
     from model_export.model import ModelConfig, build_model
+    from model_export.onnx_export import export_onnx
     from model_export.predict import OnnxPredictor, TorchPredictor
 
     state, config, metadata = load_init_weights(BUNDLED)

@@ -1,13 +1,18 @@
-"""The training loop behind ``mmrnet train`` (torch only; the CLI is in train.py)."""
+"""The training loop behind ``mmrnet train`` and the study (torch): dynamic ensemble, weight
+EMA, validation, checkpoints with their schedule segments, warm starts.
+
+Every iteration draws one input condition (``service.contract.Condition``: fused, RGB only,
+depth only) and trains with the other modality absent: its input is zeroed and its presence
+is 0 (paper, Methodology 3.1). The schedule and settings are ``training.schedule``'s.
+"""
 
 from __future__ import annotations
 
 import json
-import math
 import os
 import random
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import asdict
 from pathlib import Path
 from typing import Any
 
@@ -15,48 +20,16 @@ import numpy as np
 import torch
 from torch.utils.data import DataLoader, DistributedSampler, RandomSampler
 
+from model_export.card import dataset_info, hardware_description
+from model_export.conditions import by_condition
 from model_export.data.augment import Augmenter
 from model_export.data.dataset import BinPickingDataset, Sample
-from model_export.evaluate import CONDITIONS, evaluate_ap
+from model_export.evaluation import evaluate_ap
 from model_export.model import ModelConfig, build_model
 from model_export.predict import TorchPredictor
-from model_export.train import Profile
-from service.inference.session import PASS_PRESENCE
-
-# The dynamic-ensemble conditions: the presences of the fused and the two unimodal passes.
-CONDITION_PRESENCE = {
-    "both": PASS_PRESENCE["fused"],
-    "rgb_only": PASS_PRESENCE["rgb"],
-    "depth_only": PASS_PRESENCE["depth"],
-}
-
-
-@dataclass
-class TrainSettings:
-    data: Path
-    val: Path | None
-    out: Path
-    variant: str
-    profile: str
-    schedule: Profile
-    dynamic_ensemble: bool
-    condition_probs: tuple[float, float, float]
-    size: tuple[int, int]
-    seed: int
-    threads: int
-    resume: bool
-    limit: int | None
-    time_budget_s: float | None
-    command: str
-    init_from: Path | None = None
-    ema_decay: float = 0.999
-
-    def record(self) -> dict[str, Any]:
-        """Flat, JSON-ready settings (schedule fields at top level) for run.json and checkpoints."""
-        fields = {k: v for k, v in asdict(self).items() if k != "schedule"}
-        fields["init_from"] = str(self.init_from) if self.init_from else None
-        fields.update(asdict(self.schedule))
-        return {k: str(v) if isinstance(v, Path) else v for k, v in fields.items()}
+from model_export.training.schedule import TrainSettings, cosine_lr
+from model_export.weights import load_init_weights
+from service.contract import CONDITIONS, Condition
 
 
 def collate(
@@ -93,13 +66,6 @@ class AugmentedView(torch.utils.data.Dataset):
         rng = np.random.default_rng((self.seed, worker, index, self.draws))
         self.base.augmenter = Augmenter(rng)
         return self.base[index]
-
-
-def cosine_lr(step: int, warmup: int, progress: float, peak: float) -> float:
-    """Linear warm-up over ``warmup`` steps, then cosine decay to 2% at ``progress`` = 1."""
-    if step < warmup:
-        return peak * (step + 1) / warmup
-    return peak * (0.02 + 0.98 * 0.5 * (1 + math.cos(math.pi * min(progress, 1.0))))
 
 
 class Trainer:
@@ -151,11 +117,13 @@ class Trainer:
         )
 
     # -- conditions -----------------------------------------------------------------------
-    def draw_condition(self) -> str:
+    def draw_condition(self) -> Condition:
+        """This step's condition: drawn (dynamic ensemble), else the one the variant sees."""
         if not self.s.dynamic_ensemble or self.config.variant in ("rgb", "depth"):
-            return {"rgb": "rgb_only", "depth": "depth_only"}.get(self.config.variant, "both")
+            fixed = {"rgb": Condition.RGB_ONLY, "depth": Condition.DEPTH_ONLY}
+            return fixed.get(self.config.variant, Condition.FUSED)
         probs = np.asarray(self.s.condition_probs, dtype=np.float64)
-        return str(self.condition_rng.choice(list(CONDITION_PRESENCE), p=probs / probs.sum()))
+        return Condition(str(self.condition_rng.choice(list(CONDITIONS), p=probs / probs.sum())))
 
     def progress(self) -> float:
         """Fraction of training done: by steps, or by the time budget if that ends first.
@@ -223,12 +191,16 @@ class Trainer:
             plot_curves(s.out)
 
     def _train_step(
-        self, rgb: torch.Tensor, depth: torch.Tensor, targets: list[dict], condition: str
+        self,
+        rgb: torch.Tensor,
+        depth: torch.Tensor,
+        targets: list[dict[str, torch.Tensor]],
+        condition: Condition,
     ) -> dict[str, float]:
         lr = cosine_lr(self.step, self.s.schedule.warmup, self.progress(), self.s.schedule.lr)
         for group in self.optimizer.param_groups:
             group["lr"] = lr
-        presence = torch.tensor([CONDITION_PRESENCE[condition]] * len(targets))
+        presence = torch.tensor([condition.presence] * len(targets))
         rgb, depth, presence = (t.to(self.device) for t in (rgb, depth, presence))
         targets = [{k: v.to(self.device) for k, v in t.items()} for t in targets]
         _, losses = self.ddp_model(rgb, depth, presence, targets)
@@ -252,9 +224,9 @@ class Trainer:
         record: dict[str, Any] = {"step": self.step}
         for key, model in (("val", self.ema.module), ("val_raw", self.model)):
             model.eval()
-            predictor = TorchPredictor(model, passes=("fused",))
+            predictor = TorchPredictor(model, conditions=(Condition.FUSED,))
             with torch.no_grad():
-                record[key] = {c: evaluate_ap(predictor, val, c) for c in CONDITIONS}
+                record[key] = {c: asdict(evaluate_ap(predictor, val, c)) for c in CONDITIONS}
         self.model.train()
         self._log(record)
         for key in ("val", "val_raw"):
@@ -323,8 +295,6 @@ class Trainer:
 
     def _init_weights(self, path: Path) -> None:
         """Warm-start from a checkpoint, a committed weights file or an exported ONNX."""
-        from model_export.weights import load_init_weights
-
         state_dict, _, metadata = load_init_weights(path)
         self.model.load_state_dict(state_dict)
         self.prior_segments = list(metadata.get("segments", []))
@@ -346,47 +316,6 @@ class Trainer:
         print(f"resumed from {path} at step {self.step}", flush=True)
 
 
-def dataset_info(root: Path) -> dict[str, Any]:
-    """The generator's record of a split (seed, size, pool), from its annotations.json."""
-    info = json.loads((root / "annotations.json").read_text()).get("info", {})
-    return {"path": str(root), **info}
-
-
-def hardware_description(device: torch.device) -> str:
-    if device.type == "cuda":
-        return torch.cuda.get_device_name(device)
-    return f"CPU, {torch.get_num_threads()} threads ({os.cpu_count()} cores)"
-
-
-# Inference-only settings that may differ from training without touching any weight.
-TEST_TIME_FIELDS = (
-    "rpn_pre_nms_test",
-    "rpn_post_nms_test",
-    "score_threshold",
-    "detections_per_image",
-)
-
-
-def load_checkpoint(
-    path: str | Path, test_time: dict[str, Any] | None = None
-) -> tuple[torch.nn.Module, dict[str, Any]]:
-    """A trained model (eval mode, CPU; its EMA weights if it has them) and its metadata.
-
-    ``test_time`` overrides inference-only settings (``TEST_TIME_FIELDS``), e.g. fewer
-    proposals for a faster exported model.
-    """
-    state = torch.load(path, map_location="cpu", weights_only=False)
-    overrides = {k: v for k, v in (test_time or {}).items() if v is not None}
-    unknown = set(overrides) - set(TEST_TIME_FIELDS)
-    if unknown:
-        raise ValueError(f"not inference-only settings: {sorted(unknown)}")
-    model = build_model(ModelConfig(**{**state["config"], **overrides}))
-    # The EMA weights where the run kept them: those are what validation measured.
-    model.load_state_dict(state.get("ema", state["model"]))
-    skip = ("model", "ema", "optimizer")
-    return model.eval(), {k: v for k, v in state.items() if k not in skip}
-
-
 def plot_curves(run_dir: Path) -> None:
     """metrics.jsonl -> curves.png: training loss and validation mask AP per condition."""
     import matplotlib
@@ -405,12 +334,14 @@ def plot_curves(run_dir: Path) -> None:
     smooth = np.convolve(loss, np.ones(window) / window, mode="valid")
     ax_loss.plot(steps[window - 1 :], smooth)
     ax_loss.set(xlabel="step", ylabel="training loss (smoothed)", title="loss")
+    # Runs resumed from before the contract logged the old condition keys.
+    val_ap = [by_condition(r["val"]) for r in val]
     for condition in CONDITIONS:
         ax_ap.plot(
             [r["step"] for r in val],
-            [r["val"][condition]["mask_ap"] for r in val],
+            [ap[condition]["mask_ap"] for ap in val_ap],
             marker="o",
-            label=condition,
+            label=condition.label,
         )
     ax_ap.set(xlabel="step", ylabel="val mask AP", title="validation")
     ax_ap.legend()

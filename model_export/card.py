@@ -1,0 +1,234 @@
+"""Provenance and the model card: where a model's data, schedule and numbers come from.
+
+The card (``models/<name>.json``, rendered beside it as ``.md``) is written by ``mmrnet export``
+and given its evaluation by ``mmrnet eval --card``. Its ``training`` names the command, data,
+hardware and every schedule segment behind the weights (``training.segments``, from the
+checkpoint; ``steps`` and ``wall_time_s`` are their totals). Cards from before segments were
+recorded describe one segment (:func:`card_segments`), and their ``evaluation`` may use the
+old condition keys (``model_export.conditions``): both still render.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+from model_export.checkpoint.meta import is_complete, segments_of
+from model_export.evaluation import EvalReport
+from model_export.plain import from_plain
+from service.contract import CONDITIONS, Condition
+
+if TYPE_CHECKING:  # torch: the card is read and rendered without it
+    import torch
+
+    from model_export.model import MMRNet
+
+CARD = """\
+# Model card: {name} {version}
+
+- Variant: `{variant}` (dynamic ensemble: {dynamic_ensemble}), {parameters_m} M parameters, \
+ONNX opset {onnx_opset}, {size_mib} MiB
+- Input: {input_height}x{input_width}, backbone ResNet-{backbone_depth} to layer3 (GroupNorm), x2
+- Passes: {passes}
+- Training command: `{command}`
+- Data: {data}; {train_scenes} training scenes
+- Steps: {steps} x batch {batch_size}, seed {seed}, wall time {hours:.2f} h on {hardware}{snapshot}
+- sha256: `{sha256}`
+- onnxruntime vs eager torch: {parity}
+
+## Training segments
+
+{segments}
+
+## Evaluation (`mmrnet eval`)
+
+{evaluation}
+"""
+SNAPSHOT = " (a snapshot: the run's schedule was not finished)"
+SEGMENTS = """\
+| segment | steps | batch | peak lr | data (seed) | wall time | hardware | command |
+|---|---|---|---|---|---|---|---|
+{rows}
+
+Total: {steps} steps in {hours:.2f} h."""
+SEGMENT_ROW = (
+    "| {index} | {steps} | {batch_size} | {peak_lr} | {data} (seed {data_seed}) | {hours:.2f} h "
+    "| {hardware} | `{command}` |"
+)
+EVALUATION = """\
+Command: `{command}`
+
+{splits}"""
+SPLIT = """\
+### {split} ({num_scenes} scenes)
+
+| condition | box AP | mask AP |
+|---|---|---|
+{rows}{mc}"""
+AP_ROW = "| {label} | {box_ap:.1f} | {mask_ap:.1f} |"
+IMAGE_MC = "\n\nImage MC score: box {image_box:.3f}, mask {image_mask:.3f}"
+
+
+def dataset_info(root: Path) -> dict[str, Any]:
+    """The generator's record of a split (seed, size, pool), from its annotations.json."""
+    info = json.loads((root / "annotations.json").read_text()).get("info", {})
+    return {"path": str(root), **info}
+
+
+def hardware_description(device: torch.device | None = None) -> str:
+    """What a job runs on: the CUDA device's name, else the CPU with torch's thread count.
+
+    ``device``: a ``torch.device`` (default: the first GPU if there is one, else the CPU).
+    """
+    import torch
+
+    if device is None:
+        device = torch.device("cuda", 0) if torch.cuda.is_available() else torch.device("cpu")
+    if device.type == "cuda":
+        return torch.cuda.get_device_name(device)
+    return f"CPU, {torch.get_num_threads()} threads ({os.cpu_count()} cores)"
+
+
+def file_sha256(path: Path) -> str:
+    return hashlib.sha256(path.read_bytes()).hexdigest()
+
+
+def model_card(
+    model: MMRNet,
+    meta: dict[str, Any],
+    checkpoint: Path,
+    out: Path,
+    name: str,
+    version: str,
+    conditions: tuple[Condition, ...],
+    opset: int,
+) -> dict[str, Any]:
+    """The card of ``out``, exported (ONNX ``opset``) from ``model``, read from ``checkpoint``
+    with metadata ``meta``."""
+    run_file = checkpoint.parent / "run.json"
+    run_info = json.loads(run_file.read_text()) if run_file.exists() else {}
+    settings = meta.get("settings", {})
+    segments = segments_of(meta, run_info)
+    return {
+        "name": name,
+        "version": version,
+        "file": out.name,
+        "sha256": file_sha256(out),
+        "size_mib": round(out.stat().st_size / 2**20, 2),
+        "variant": model.config.variant,
+        "dynamic_ensemble": settings.get("dynamic_ensemble"),
+        "model": model.config.to_dict(),
+        "parameters_m": round(sum(p.numel() for p in model.parameters()) / 1e6, 2),
+        # The graph's passes by their ONNX prefixes (its output names).
+        "passes": [c.onnx_prefix for c in conditions],
+        "onnx_opset": opset,
+        "training": {
+            "command": run_info.get("command"),
+            "data": run_info.get("data", {}),
+            "train_scenes": run_info.get("train_scenes"),
+            "steps": sum(s.get("steps") or 0 for s in segments),
+            "batch_size": settings.get("batch_size"),
+            "seed": settings.get("seed"),
+            "wall_time_s": sum(s.get("wall_time_s") or 0 for s in segments),
+            "complete": is_complete(meta),
+            "hardware": meta.get("hardware"),
+            "segments": segments,
+        },
+        "evaluation": {},
+    }
+
+
+def card_segments(card: dict[str, Any]) -> list[dict[str, Any]]:
+    """A card's training segments; a card from before segments were recorded describes one."""
+    t = card.get("training")
+    if not t:
+        return []
+    if t.get("segments"):
+        return list(t["segments"])
+    train = t.get("data", {}).get("train", {})
+    return [
+        {
+            "command": t.get("command"),
+            "data": train.get("path"),
+            "data_seed": train.get("seed"),
+            "data_generator": train.get("generator"),
+            "train_scenes": t.get("train_scenes"),
+            "steps": t.get("steps"),
+            "batch_size": t.get("batch_size"),
+            "wall_time_s": t.get("wall_time_s"),
+            "hardware": t.get("hardware"),
+        }
+    ]
+
+
+def write_card(card: dict[str, Any], path: Path) -> None:
+    """Write the card JSON and its rendered Markdown beside it."""
+    path.write_text(json.dumps(card, indent=2) + "\n")
+    path.with_suffix(".md").write_text(render_card(card))
+
+
+def render_card(card: dict[str, Any]) -> str:
+    t, m = card["training"], card["model"]
+    return CARD.format(
+        **{k: card[k] for k in ("name", "version", "variant", "dynamic_ensemble", "sha256")},
+        **{k: card[k] for k in ("parameters_m", "onnx_opset", "size_mib")},
+        input_height=m["input_height"],
+        input_width=m["input_width"],
+        backbone_depth=m["backbone_depth"],
+        passes=", ".join(card["passes"]),
+        command=t["command"],
+        data=json.dumps(t["data"]),
+        train_scenes=t["train_scenes"],
+        steps=t["steps"],
+        batch_size=t["batch_size"],
+        seed=t["seed"],
+        hours=(t["wall_time_s"] or 0) / 3600,
+        hardware=t["hardware"],
+        snapshot="" if t.get("complete", True) else SNAPSHOT,
+        parity=json.dumps(card.get("onnx_parity")),
+        segments=_segments_md(card_segments(card)),
+        evaluation=_evaluation_md(card.get("evaluation") or {}),
+    )
+
+
+def _segments_md(segments: list[dict[str, Any]]) -> str:
+    if not segments:
+        return "Not recorded."
+    rows = "\n".join(
+        SEGMENT_ROW.format(
+            index=i,
+            **{k: _cell(s.get(k)) for k in ("steps", "batch_size", "peak_lr", "data", "data_seed")},
+            hours=(s.get("wall_time_s") or 0) / 3600,
+            hardware=_cell(s.get("hardware")),
+            command=s.get("command"),
+        )
+        for i, s in enumerate(segments, 1)
+    )
+    steps = sum(s.get("steps") or 0 for s in segments)
+    hours = sum(s.get("wall_time_s") or 0 for s in segments) / 3600
+    return SEGMENTS.format(rows=rows, steps=steps, hours=hours)
+
+
+def _cell(value: Any) -> Any:
+    """A table cell: ``-`` where a segment (an older one) did not record the value."""
+    return "-" if value is None else value
+
+
+def _evaluation_md(evaluation: dict[str, Any]) -> str:
+    if not evaluation:
+        return "Not evaluated yet."
+    report = from_plain(EvalReport, evaluation)
+    splits = []
+    for split, result in report.splits.items():
+        rows = "\n".join(
+            AP_ROW.format(label=c.label, box_ap=result.ap[c].box_ap, mask_ap=result.ap[c].mask_ap)
+            for c in CONDITIONS
+            if c in result.ap
+        )
+        mc = result.mc
+        image = "" if mc.image_mask is None else IMAGE_MC.format(**vars(mc))
+        splits.append(SPLIT.format(split=split, num_scenes=result.num_scenes, rows=rows, mc=image))
+    return EVALUATION.format(command=report.command, splits="\n\n".join(splits))

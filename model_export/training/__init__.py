@@ -1,0 +1,2 @@
+"""Training behind ``mmrnet train`` and the study: ``schedule`` holds the schedule and settings
+(``Profile``, ``PROFILES``, ``TrainSettings``; no torch), ``loop`` the ``Trainer`` (torch)."""

@@ -1,0 +1,129 @@
+"""The training schedule and settings: what ``mmrnet train`` and the study ask the loop for.
+
+No torch here, so the command line (``mmrnet train --help``) and the study's planning read
+the profiles without it.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass, replace
+from pathlib import Path
+from typing import Any
+
+
+@dataclass(frozen=True)
+class Profile:
+    """A training schedule: how long, how big, how often to validate and checkpoint."""
+
+    steps: int
+    batch_size: int
+    lr: float
+    warmup: int
+    val_every: int
+    val_scenes: int
+    checkpoint_every: int
+    loader_workers: int
+
+
+PROFILES = {
+    # Sized for this project's 2-core CPU machine: ~0.6 s/step at 240x320.
+    "cpu": Profile(8000, 2, 3e-4, 300, 1000, 40, 100, 1),
+    "gpu": Profile(30000, 8, 6e-4, 1000, 2000, 100, 500, 6),
+    # A few iterations on tiny scenes: what CI runs.
+    "tiny": Profile(6, 2, 3e-4, 2, 3, 2, 3, 0),
+}
+# Dynamic-ensemble draw probabilities, in the order of service.contract.CONDITIONS.
+CONDITION_PROBS = (1 / 3, 1 / 3, 1 / 3)
+SIZE = (240, 320)
+EMA_DECAY = 0.999
+
+
+@dataclass
+class TrainSettings:
+    data: Path
+    val: Path | None
+    out: Path
+    variant: str
+    profile: str
+    schedule: Profile
+    dynamic_ensemble: bool
+    condition_probs: tuple[float, float, float]
+    size: tuple[int, int]
+    seed: int
+    threads: int
+    resume: bool
+    limit: int | None
+    time_budget_s: float | None
+    command: str
+    init_from: Path | None = None
+    ema_decay: float = EMA_DECAY
+
+    def record(self) -> dict[str, Any]:
+        """Flat, JSON-ready settings (schedule fields at top level) for run.json and checkpoints."""
+        fields = {k: v for k, v in asdict(self).items() if k != "schedule"}
+        fields["init_from"] = str(self.init_from) if self.init_from else None
+        fields.update(asdict(self.schedule))
+        return {k: str(v) if isinstance(v, Path) else v for k, v in fields.items()}
+
+
+def train_settings(
+    *,
+    data: Path,
+    out: Path,
+    command: str,
+    variant: str = "gated",
+    val: Path | None = None,
+    profile: str = "cpu",
+    steps: int | None = None,
+    batch_size: int | None = None,
+    lr: float | None = None,
+    dynamic_ensemble: bool = True,
+    condition_probs: tuple[float, float, float] = CONDITION_PROBS,
+    size: tuple[int, int] = SIZE,
+    seed: int = 0,
+    threads: int = 2,
+    resume: bool = False,
+    limit: int | None = None,
+    time_budget_s: float | None = None,
+    init_from: Path | None = None,
+    ema_decay: float = EMA_DECAY,
+) -> TrainSettings:
+    """Settings on ``profile``'s schedule, its steps, batch size and peak rate overridden where
+    given (warm-up then at most a tenth of the steps). ``command``: the ``mmrnet train``
+    command line that asks for them, recorded in the run and the model card."""
+    base = PROFILES[profile]
+    steps = steps or base.steps
+    schedule = replace(
+        base,
+        steps=steps,
+        batch_size=batch_size or base.batch_size,
+        lr=lr or base.lr,
+        warmup=min(base.warmup, max(steps // 10, 1)),
+    )
+    return TrainSettings(
+        data=data,
+        val=val,
+        out=out,
+        variant=variant,
+        profile=profile,
+        schedule=schedule,
+        dynamic_ensemble=dynamic_ensemble,
+        condition_probs=condition_probs,
+        size=size,
+        seed=seed,
+        threads=threads,
+        resume=resume,
+        limit=limit,
+        time_budget_s=time_budget_s,
+        command=command,
+        init_from=init_from,
+        ema_decay=ema_decay,
+    )
+
+
+def cosine_lr(step: int, warmup: int, progress: float, peak: float) -> float:
+    """Linear warm-up over ``warmup`` steps, then cosine decay to 2% at ``progress`` = 1."""
+    if step < warmup:
+        return peak * (step + 1) / warmup
+    return peak * (0.02 + 0.98 * 0.5 * (1 + math.cos(math.pi * min(progress, 1.0))))

@@ -1,0 +1,78 @@
+"""The model card: schedule segments from the checkpoint, totals, and cards written before."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from types import SimpleNamespace
+
+from model_export.card import card_segments, model_card, render_card
+from model_export.checkpoint.meta import RunInfo, is_complete, segments_of
+from service.contract import CONDITIONS
+
+REPO = Path(__file__).resolve().parent.parent
+SEGMENTS = [
+    {"command": "mmrnet train --steps 4000", "data": "data/train", "data_seed": 0, "steps": 4000,
+     "batch_size": 2, "peak_lr": 3e-4, "wall_time_s": 3600, "hardware": "CPU, 2 threads"},
+    {"command": "mmrnet train --init-from a.onnx", "data": "data/train", "data_seed": 1,
+     "steps": 2000, "batch_size": 8, "peak_lr": 6e-4, "wall_time_s": 600, "hardware": "H100"},
+]  # fmt: skip
+
+
+def _model() -> SimpleNamespace:
+    config = SimpleNamespace(
+        variant="gated",
+        to_dict=lambda: {"input_height": 240, "input_width": 320, "backbone_depth": 18},
+    )
+    return SimpleNamespace(config=config, parameters=lambda: [SimpleNamespace(numel=lambda: 1000)])
+
+
+def _meta(**extra: object) -> dict:
+    settings = {"steps": 2000, "batch_size": 8, "seed": 0, "dynamic_ensemble": True}
+    return {"step": 2000, "elapsed_s": 600.4, "hardware": "H100", "settings": settings, **extra}
+
+
+def test_the_card_records_and_renders_every_segment(tmp_path: Path) -> None:
+    run = tmp_path / "run"
+    run.mkdir()
+    (run / "run.json").write_text(json.dumps({"command": "mmrnet train ...", "data": {}}))
+    onnx = tmp_path / "m.onnx"
+    onnx.write_bytes(b"not a real graph")
+    card = model_card(
+        _model(), _meta(segments=SEGMENTS), run / "last.pt", onnx, "m", "1.0", CONDITIONS, 17
+    )
+    t = card["training"]
+    assert t["segments"] == SEGMENTS and t["complete"]
+    assert t["steps"] == 6000 and t["wall_time_s"] == 4200  # totals over the segments
+    assert card["passes"] == ["fused", "rgb", "depth"]  # the graph's output prefixes
+    md = render_card(card)
+    segments = md.split("## Training segments")[1].split("##")[0]
+    assert "| 1 | 4000 | 2 | 0.0003 | data/train (seed 0) | 1.00 h | CPU, 2 threads |" in segments
+    assert "| 2 | 2000 | 8 | 0.0006 | data/train (seed 1) | 0.17 h | H100 |" in segments
+    assert "Total: 6000 steps in 1.17 h." in segments
+    assert "Not evaluated yet." in md
+
+
+def test_a_checkpoint_without_segments_is_one_segment() -> None:
+    meta = _meta()
+    info = {"train_scenes": 100, "data": {"train": {"path": "data/train", "seed": 3}}}
+    (segment,) = segments_of(meta, info)
+    assert segment["steps"] == 2000 and segment["wall_time_s"] == 600
+    assert segment["data"] == "data/train" and segment["data_seed"] == 3
+    assert is_complete(meta) and not is_complete({**meta, "step": 10})
+    assert RunInfo.from_meta("last.pt", {**meta, "step": 10}).complete is False
+
+
+def test_the_bundled_card_from_before_still_renders() -> None:
+    card = json.loads((REPO / "models" / "mmrnet_default.json").read_text())
+    assert "segments" not in card["training"]  # written before segments were recorded
+    assert "both" in card["evaluation"]["splits"]["test"]["ap"]  # and the condition words
+    (segment,) = card_segments(card)
+    assert segment["steps"] == card["training"]["steps"]
+    md = render_card(card)
+    test = md.split("### test (200 scenes)")[1].split("###")[0]
+    ap = card["evaluation"]["splits"]["test"]["ap"]
+    assert f"| fused | {ap['both']['box_ap']:.1f} | {ap['both']['mask_ap']:.1f} |" in test
+    rgb_off = ap["rgb_off"]  # the depth-only condition
+    assert f"| depth only (RGB off) | {rgb_off['box_ap']:.1f} | {rgb_off['mask_ap']:.1f} |" in test
+    assert "| rgb_off |" not in md and "Image MC score: box 0.775, mask 0.747" in md
