@@ -16,6 +16,16 @@ groups:
         expr: >
           histogram_quantile(0.5,
             sum by (job, kind, le) (rate(mmrnet_image_mc_score_bucket{job="mmrnet"}[10m])))
+      # Per-camera image consistency S_m median per kind and modality over 10 minutes, and the
+      # same over a day: the baseline MMRNetCameraSilentFault compares each camera with.
+      - record: mmrnet:modality_mc_score:median10m
+        expr: >
+          histogram_quantile(0.5,
+            sum by (job, kind, modality, le) (rate(mmrnet_modality_mc_score_bucket{job="mmrnet"}[10m])))
+      - record: mmrnet:modality_mc_score:median1d
+        expr: >
+          histogram_quantile(0.5,
+            sum by (job, kind, modality, le) (rate(mmrnet_modality_mc_score_bucket{job="mmrnet"}[1d])))
       # Fraction of detected objects flagged not safe to pick, over 10 minutes.
       - record: mmrnet:unsafe_object_ratio:rate10m
         expr: >
@@ -77,6 +87,46 @@ groups:
             transparent or specular packaging). Open the reliability dashboard (GET /dashboard),
             look at recent requests' overlays and per-modality MC to see which sensor disagrees,
             and inspect that camera. If the items are new, collect scenes for retraining.
+
+      # A camera that is silently wrong (misregistered, blurred, covered, glare) passes its
+      # health check, so MMRNetModalityUnavailable stays quiet; its S_m (how well its own
+      # pass agrees with the fused output) drops. Clean S_m differs by camera and model
+      # (bundled model: RGB ~0.44, depth ~0.60 mask), so each camera is compared with its own
+      # median over the last day, not with one fixed threshold. Any health-check failure of
+      # that camera in the window silences this alert: the fault is then not silent.
+      - alert: MMRNetCameraSilentFault
+        expr: >
+          (
+            histogram_quantile(0.5,
+              sum by (job, modality, le) (rate(mmrnet_modality_mc_score_bucket{job="mmrnet", kind="mask"}[10m])))
+            /
+            histogram_quantile(0.5,
+              sum by (job, modality, le) (rate(mmrnet_modality_mc_score_bucket{job="mmrnet", kind="mask"}[1d])))
+          ) < 0.8
+          and on (job, modality)
+          sum by (job, modality) (increase(mmrnet_modality_mc_score_count{job="mmrnet", kind="mask"}[10m])) >= 10
+          and on (job, modality)
+          sum by (job, modality) (increase(mmrnet_modality_mc_score_count{job="mmrnet", kind="mask"}[1d])) >= 100
+          unless on (job, modality)
+          sum by (job, modality) (increase(mmrnet_modality_unavailable_total{job="mmrnet"}[10m])) > 0
+        for: 10m
+        labels:
+          severity: warning
+        annotations:
+          summary: "{{ $labels.modality }} camera consistency at {{ $value | humanizePercentage }} of its daily median, health OK"
+          description: >-
+            Over the last 10 minutes the median mask consistency S_m of the {{ $labels.modality }}
+            camera (how well the model's {{ $labels.modality }}-only pass agrees with the fused
+            output, at least 10 fused requests) was {{ $value | humanizePercentage }} of its
+            median over the last day (threshold 80%), while every {{ $labels.modality }} image
+            passed the sensor-health check. The camera is probably silently wrong: moved or
+            misregistered against the other camera, out of focus, partly covered, glare, or a
+            depth scale error. Pick risk rises for the objects it sees, so more picks are skipped.
+            Open the reliability dashboard (GET /dashboard, "Image consistency per camera") to
+            see when it started, look at a recent overlay, then inspect and clean the
+            {{ $labels.modality }} camera and check its calibration. If both cameras fire at
+            once, the bin contents changed (new items) or the cameras' registration broke.
+            Right after a model change the daily baseline still holds the old model's values.
 
       - alert: MMRNetUnsafeObjectRateHigh
         expr: >

@@ -225,6 +225,152 @@ tests:
         alertname: MMRNetModalityUnavailable
         exp_alerts: []
 
+  # ---------------------------------------------------------------- MMRNetCameraSilentFault
+  # One fused request every 15 s, S_m (mask) per camera. For the first hour depth S_m is in
+  # (0.5, 0.6], then in (0.3, 0.4]: at 85m its 10-minute median is 0.35 against a day median
+  # (all 85 minutes: 240 clean, 100 faulty) of 0.5 + 0.1 * 70 / 240 = 0.529, a ratio of 66.14%.
+  # RGB stays in (0.4, 0.5] all along: below any single fixed threshold one might pick, but
+  # steady, so it does not fire.
+  - name: depth consistency dropping while its health check passes fires, naming depth
+    interval: 15s
+    input_series:
+      - series: 'mmrnet_modality_mc_score_bucket{job="mmrnet", instance="mmrnet:8000", kind="mask", modality="depth", le="0.3"}'
+        values: '0x360'
+      - series: 'mmrnet_modality_mc_score_bucket{job="mmrnet", instance="mmrnet:8000", kind="mask", modality="depth", le="0.4"}'
+        values: '0x240 1+1x119'
+      - series: 'mmrnet_modality_mc_score_bucket{job="mmrnet", instance="mmrnet:8000", kind="mask", modality="depth", le="0.5"}'
+        values: '0x240 1+1x119'
+      - series: 'mmrnet_modality_mc_score_bucket{job="mmrnet", instance="mmrnet:8000", kind="mask", modality="depth", le="0.6"}'
+        values: '0+1x360'
+      - series: 'mmrnet_modality_mc_score_bucket{job="mmrnet", instance="mmrnet:8000", kind="mask", modality="depth", le="+Inf"}'
+        values: '0+1x360'
+      - series: 'mmrnet_modality_mc_score_count{job="mmrnet", instance="mmrnet:8000", kind="mask", modality="depth"}'
+        values: '0+1x360'
+      - series: 'mmrnet_modality_mc_score_bucket{job="mmrnet", instance="mmrnet:8000", kind="mask", modality="rgb", le="0.3"}'
+        values: '0x360'
+      - series: 'mmrnet_modality_mc_score_bucket{job="mmrnet", instance="mmrnet:8000", kind="mask", modality="rgb", le="0.4"}'
+        values: '0x360'
+      - series: 'mmrnet_modality_mc_score_bucket{job="mmrnet", instance="mmrnet:8000", kind="mask", modality="rgb", le="0.5"}'
+        values: '0+1x360'
+      - series: 'mmrnet_modality_mc_score_bucket{job="mmrnet", instance="mmrnet:8000", kind="mask", modality="rgb", le="0.6"}'
+        values: '0+1x360'
+      - series: 'mmrnet_modality_mc_score_bucket{job="mmrnet", instance="mmrnet:8000", kind="mask", modality="rgb", le="+Inf"}'
+        values: '0+1x360'
+      - series: 'mmrnet_modality_mc_score_count{job="mmrnet", instance="mmrnet:8000", kind="mask", modality="rgb"}'
+        values: '0+1x360'
+    alert_rule_test:
+      - eval_time: 72m       # the drop is 12 minutes old: pending
+        alertname: MMRNetCameraSilentFault
+        exp_alerts: []
+      - eval_time: 85m
+        alertname: MMRNetCameraSilentFault
+        exp_alerts:
+          - exp_labels:
+              severity: warning
+              job: mmrnet
+              modality: depth
+            exp_annotations:
+              summary: "depth camera consistency at 66.14% of its daily median, health OK"
+              description: "Over the last 10 minutes the median mask consistency S_m of the depth camera (how well the model's depth-only pass agrees with the fused output, at least 10 fused requests) was 66.14% of its median over the last day (threshold 80%), while every depth image passed the sensor-health check. The camera is probably silently wrong: moved or misregistered against the other camera, out of focus, partly covered, glare, or a depth scale error. Pick risk rises for the objects it sees, so more picks are skipped. Open the reliability dashboard (GET /dashboard, \"Image consistency per camera\") to see when it started, look at a recent overlay, then inspect and clean the depth camera and check its calibration. If both cameras fire at once, the bin contents changed (new items) or the cameras' registration broke. Right after a model change the daily baseline still holds the old model's values."
+      - eval_time: 85m
+        alertname: MMRNetModalityUnavailable
+        exp_alerts: []
+    promql_expr_test:
+      - expr: round(mmrnet:modality_mc_score:median10m, 0.001)
+        eval_time: 85m
+        exp_samples:
+          - labels: '{job="mmrnet", kind="mask", modality="depth"}'
+            value: 0.35
+          - labels: '{job="mmrnet", kind="mask", modality="rgb"}'
+            value: 0.45
+      - expr: round(mmrnet:modality_mc_score:median1d, 0.001)
+        eval_time: 85m
+        exp_samples:
+          - labels: '{job="mmrnet", kind="mask", modality="depth"}'
+            value: 0.529
+          - labels: '{job="mmrnet", kind="mask", modality="rgb"}'
+            value: 0.45
+
+  # The same depth S_m drop, but from 60m two requests in three also arrive with a depth image
+  # that fails its health check (rgb_only mode): the fault is not silent. The health alert
+  # names the camera; the silent-fault alert stays quiet.
+  - name: depth failing its health check fires the health alert, not the silent-fault alert
+    interval: 15s
+    input_series:
+      - series: 'mmrnet_modality_mc_score_bucket{job="mmrnet", instance="mmrnet:8000", kind="mask", modality="depth", le="0.3"}'
+        values: '0x360'
+      - series: 'mmrnet_modality_mc_score_bucket{job="mmrnet", instance="mmrnet:8000", kind="mask", modality="depth", le="0.4"}'
+        values: '0x240 1+1x119'
+      - series: 'mmrnet_modality_mc_score_bucket{job="mmrnet", instance="mmrnet:8000", kind="mask", modality="depth", le="0.5"}'
+        values: '0x240 1+1x119'
+      - series: 'mmrnet_modality_mc_score_bucket{job="mmrnet", instance="mmrnet:8000", kind="mask", modality="depth", le="0.6"}'
+        values: '0+1x360'
+      - series: 'mmrnet_modality_mc_score_bucket{job="mmrnet", instance="mmrnet:8000", kind="mask", modality="depth", le="+Inf"}'
+        values: '0+1x360'
+      - series: 'mmrnet_modality_mc_score_count{job="mmrnet", instance="mmrnet:8000", kind="mask", modality="depth"}'
+        values: '0+1x360'
+      - series: 'mmrnet_segment_mode_total{job="mmrnet", instance="mmrnet:8000", mode="fused"}'
+        values: '0+1x360'
+      - series: 'mmrnet_segment_mode_total{job="mmrnet", instance="mmrnet:8000", mode="rgb_only"}'
+        values: '0x240 2+2x119'
+      - series: 'mmrnet_modality_unavailable_total{job="mmrnet", instance="mmrnet:8000", modality="depth", reason="depth_mostly_invalid"}'
+        values: '0x240 2+2x119'
+    alert_rule_test:
+      - eval_time: 85m
+        alertname: MMRNetCameraSilentFault
+        exp_alerts: []
+      - eval_time: 85m
+        alertname: MMRNetModalityUnavailable
+        exp_alerts:
+          - exp_labels:
+              severity: critical
+              job: mmrnet
+              modality: depth
+            exp_annotations:
+              summary: "The depth camera input has been unavailable for over 1 minute"
+              description: "For more than 1 minute most segmentation requests (66.67%) arrived without a usable depth image (missing, undecodable, or rejected by the sensor-health check). The service runs in degraded single-modality mode: there is no multimodal consistency check, so the degraded-mode policy decides pick safety. Find the reason in mmrnet_modality_unavailable_total by reason or the \"last failure\" field on the reliability dashboard, then check the depth camera, its cable and driver, and the client that uploads it."
+
+  # Depth S_m dips from (0.5, 0.6] to (0.4, 0.5]: 0.45 / 0.529 = 85% of its day median, above
+  # 80%. RGB S_m collapses to (0.1, 0.2] but on one fused request every 2 minutes (5 in 10
+  # minutes < 10).
+  - name: a 15% dip, or a drop on too few requests, does not fire
+    interval: 15s
+    input_series:
+      - series: 'mmrnet_modality_mc_score_bucket{job="mmrnet", instance="mmrnet:8000", kind="mask", modality="depth", le="0.4"}'
+        values: '0x360'
+      - series: 'mmrnet_modality_mc_score_bucket{job="mmrnet", instance="mmrnet:8000", kind="mask", modality="depth", le="0.5"}'
+        values: '0x240 1+1x119'
+      - series: 'mmrnet_modality_mc_score_bucket{job="mmrnet", instance="mmrnet:8000", kind="mask", modality="depth", le="0.6"}'
+        values: '0+1x360'
+      - series: 'mmrnet_modality_mc_score_bucket{job="mmrnet", instance="mmrnet:8000", kind="mask", modality="depth", le="+Inf"}'
+        values: '0+1x360'
+      - series: 'mmrnet_modality_mc_score_count{job="mmrnet", instance="mmrnet:8000", kind="mask", modality="depth"}'
+        values: '0+1x360'
+      - series: 'mmrnet_modality_mc_score_bucket{job="mmrnet", instance="mmrnet:8000", kind="mask", modality="rgb", le="0.1"}'
+        values: '0x360'
+      - series: 'mmrnet_modality_mc_score_bucket{job="mmrnet", instance="mmrnet:8000", kind="mask", modality="rgb", le="0.2"}'
+        values: '0x240 0.125+0.125x119'
+      - series: 'mmrnet_modality_mc_score_bucket{job="mmrnet", instance="mmrnet:8000", kind="mask", modality="rgb", le="0.4"}'
+        values: '0+0x240 0.125+0.125x119'
+      - series: 'mmrnet_modality_mc_score_bucket{job="mmrnet", instance="mmrnet:8000", kind="mask", modality="rgb", le="0.5"}'
+        values: '0+1x240 240.125+0.125x119'
+      - series: 'mmrnet_modality_mc_score_bucket{job="mmrnet", instance="mmrnet:8000", kind="mask", modality="rgb", le="+Inf"}'
+        values: '0+1x240 240.125+0.125x119'
+      - series: 'mmrnet_modality_mc_score_count{job="mmrnet", instance="mmrnet:8000", kind="mask", modality="rgb"}'
+        values: '0+1x240 240.125+0.125x119'
+    alert_rule_test:
+      - eval_time: 85m
+        alertname: MMRNetCameraSilentFault
+        exp_alerts: []
+    promql_expr_test:
+      - expr: round(mmrnet:modality_mc_score:median10m, 0.001)
+        eval_time: 85m
+        exp_samples:
+          - labels: '{job="mmrnet", kind="mask", modality="depth"}'
+            value: 0.45
+          - labels: '{job="mmrnet", kind="mask", modality="rgb"}'
+            value: 0.15
+
   # ---------------------------------------------------------------- MMRNetLatencyP95High
   - name: slow segment endpoint fires
     interval: 1m

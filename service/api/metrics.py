@@ -20,13 +20,20 @@ from prometheus_client import (
 )
 from prometheus_client.multiprocess import MultiProcessCollector
 
-from service.contract import Modality
+from service.contract import Condition, Modality
 from service.dataplane.result import SegmentResult
 from service.dataplane.safety import primary_reason
 from service.perception.sensor_health import Health
 
 LATENCY_BUCKETS = (0.005, 0.01, 0.025, 0.05, 0.1, 0.15, 0.2, 0.3, 0.5, 0.75, 1.0, 2.0, 5.0, 10.0)
 MC_BUCKETS = (0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9, 0.95, 1.0)
+# S_m per camera: clean levels differ by camera (bundled model, test split: RGB ~0.44, depth
+# ~0.60 mask) and the silent-fault alert compares a camera with its own baseline, so the
+# median must resolve a 20 % drop: 0.05 steps.
+MODALITY_MC_BUCKETS = tuple(round(0.05 * k, 2) for k in range(1, 21))
+# Pick risk is a probability whose operating point sits low (bundled model: 0.127): finer there.
+RISK_BUCKETS = (0.01, 0.025, 0.05, 0.075, 0.1, 0.125, 0.15, 0.2, 0.25, 0.3, 0.4, 0.5, 0.6)
+RISK_BUCKETS += (0.7, 0.8, 0.9, 1.0)
 
 
 def latency_buckets(slo_s: float) -> tuple[float, ...]:
@@ -73,6 +80,22 @@ class Metrics:
             buckets=MC_BUCKETS,
             registry=reg,
         )
+        # S_m of each camera: the image MC above averages the cameras, so a camera that is
+        # silently wrong (its health check passes) only shows here (alert
+        # MMRNetCameraSilentFault names it).
+        self.modality_mc = Histogram(
+            p + "modality_mc_score",
+            "Per-modality image consistency S_m (a camera's pass against the fused output)",
+            ["kind", "modality"],
+            buckets=MODALITY_MC_BUCKETS,
+            registry=reg,
+        )
+        self.object_risk = Histogram(
+            p + "object_risk",
+            "Calibrated pick risk of fused-mode objects",
+            buckets=RISK_BUCKETS,
+            registry=reg,
+        )
         self.segment_mode = Counter(
             p + "segment_mode", "Segment requests by mode", ["mode"], registry=reg
         )
@@ -109,6 +132,22 @@ class Metrics:
             multiprocess_mode="liveall",
         )
 
+        # Optional capture of requests for labelling (service/dataplane/capture.py).
+        self.captured = Counter(
+            p + "captured", "Requests stored by the capture", ["reason"], registry=reg
+        )
+        self.capture_dropped = Counter(
+            p + "capture_dropped",
+            "Requests selected for capture but not stored",
+            ["reason"],
+            registry=reg,
+        )
+        self.capture_evicted = Counter(
+            p + "capture_evicted",
+            "Captured requests deleted to stay within the count and size bounds",
+            registry=reg,
+        )
+
     def render(self) -> tuple[bytes, str]:
         """The exposition text and its content type."""
         if self.multiprocess:
@@ -136,7 +175,30 @@ class Metrics:
             if obj.mc is not None:
                 self.object_mc.labels("box").observe(obj.mc.box)
                 self.object_mc.labels("mask").observe(obj.mc.mask)
+            if obj.risk is not None and result.mode is Condition.FUSED:
+                self.object_risk.observe(obj.risk)
         mc = result.mc
         if mc is not None and mc.box.image_mc is not None and mc.mask.image_mc is not None:
             self.image_mc.labels("box").observe(mc.box.image_mc)
             self.image_mc.labels("mask").observe(mc.mask.image_mc)
+            for kind, scores in (("box", mc.box), ("mask", mc.mask)):
+                for modality, s_m in scores.modality_mc.items():
+                    if s_m is not None:
+                        self.modality_mc.labels(kind, Modality(modality).value).observe(s_m)
+
+
+class CaptureMetrics:
+    """The capture's counters (``service.dataplane.capture.CaptureCounters``): the dataplane
+    calls these from its writer thread and knows nothing of Prometheus."""
+
+    def __init__(self, metrics: Metrics) -> None:
+        self._m = metrics
+
+    def stored(self, reason: str) -> None:
+        self._m.captured.labels(reason).inc()
+
+    def dropped(self, reason: str) -> None:
+        self._m.capture_dropped.labels(reason).inc()
+
+    def evicted(self, n: int) -> None:
+        self._m.capture_evicted.inc(n)

@@ -49,6 +49,7 @@ EXPECTED_ALERTS = {
     "MMRNetTargetDown",
     "MMRNetTargetMissing",
     "MMRNetImageMCLow",
+    "MMRNetCameraSilentFault",
     "MMRNetUnsafeObjectRateHigh",
     "MMRNetModalityUnavailable",
     "MMRNetLatencyP95High",

@@ -20,6 +20,14 @@ spec:
           expr: |
             histogram_quantile(0.5,
               sum by (job, kind, le) (rate(mmrnet_image_mc_score_bucket{job="mmrnet"}[10m])))
+        - record: mmrnet:modality_mc_score:median10m
+          expr: |
+            histogram_quantile(0.5,
+              sum by (job, kind, modality, le) (rate(mmrnet_modality_mc_score_bucket{job="mmrnet"}[10m])))
+        - record: mmrnet:modality_mc_score:median1d
+          expr: |
+            histogram_quantile(0.5,
+              sum by (job, kind, modality, le) (rate(mmrnet_modality_mc_score_bucket{job="mmrnet"}[1d])))
         - record: mmrnet:unsafe_object_ratio:rate10m
           expr: |
             sum by (job) (rate(mmrnet_unsafe_objects_total{job="mmrnet"}[10m])) / sum by (job) (rate(mmrnet_objects_total{job="mmrnet"}[10m]))
@@ -69,6 +77,33 @@ spec:
               Open the reliability dashboard (GET /dashboard), look at recent requests'' overlays
               and per-modality MC to see which sensor disagrees, and inspect that camera. If the items
               are new, collect scenes for retraining.'
+        - alert: MMRNetCameraSilentFault
+          expr: |
+            (
+              histogram_quantile(0.5,
+                sum by (job, modality, le) (rate(mmrnet_modality_mc_score_bucket{job="mmrnet", kind="mask"}[10m])))
+              /
+              histogram_quantile(0.5,
+                sum by (job, modality, le) (rate(mmrnet_modality_mc_score_bucket{job="mmrnet", kind="mask"}[1d])))
+            ) < 0.8 and on (job, modality) sum by (job, modality) (increase(mmrnet_modality_mc_score_count{job="mmrnet", kind="mask"}[10m])) >= 10 and on (job, modality) sum by (job, modality) (increase(mmrnet_modality_mc_score_count{job="mmrnet", kind="mask"}[1d])) >= 100 unless on (job, modality) sum by (job, modality) (increase(mmrnet_modality_unavailable_total{job="mmrnet"}[10m])) > 0
+          for: 10m
+          labels:
+            severity: warning
+          annotations:
+            summary: '{{ $labels.modality }} camera consistency at {{ $value | humanizePercentage
+              }} of its daily median, health OK'
+            description: 'Over the last 10 minutes the median mask consistency S_m of the {{ $labels.modality
+              }} camera (how well the model''s {{ $labels.modality }}-only pass agrees with the fused
+              output, at least 10 fused requests) was {{ $value | humanizePercentage }} of its median
+              over the last day (threshold 80%), while every {{ $labels.modality }} image passed the
+              sensor-health check. The camera is probably silently wrong: moved or misregistered against
+              the other camera, out of focus, partly covered, glare, or a depth scale error. Pick
+              risk rises for the objects it sees, so more picks are skipped. Open the reliability
+              dashboard (GET /dashboard, "Image consistency per camera") to see when it started, look
+              at a recent overlay, then inspect and clean the {{ $labels.modality }} camera and check
+              its calibration. If both cameras fire at once, the bin contents changed (new items)
+              or the cameras'' registration broke. Right after a model change the daily baseline still
+              holds the old model''s values.'
         - alert: MMRNetUnsafeObjectRateHigh
           expr: |
             sum by (job) (rate(mmrnet_unsafe_objects_total{job="mmrnet"}[10m])) / sum by (job) (rate(mmrnet_objects_total{job="mmrnet"}[10m])) > 0.3 and on (job) sum by (job) (increase(mmrnet_objects_total{job="mmrnet"}[10m])) >= 20
