@@ -7,8 +7,12 @@
 3. Requests/s at saturation through real HTTP (uvicorn, one worker) vs the raw model's rate,
    with one 2-thread pipeline and with two 1-thread pipelines; and what one HTTP round trip
    adds to the pipeline's own time.
+4. The 3D step (centroid, extent, pick point per object, pick order) as a share of a fused
+   request's server time at 480x640 with 20 objects (goal <= 5%): its own stage time, and the
+   request with intrinsics against the same request without (3D off), interleaved.
 
     .venv/bin/python bench/bench_service.py [--model models/mmrnet_default.onnx] [--seconds 15]
+    .venv/bin/python bench/bench_service.py --only-3d     # section 4 alone
 """
 
 from __future__ import annotations
@@ -31,20 +35,27 @@ import numpy as np
 REPO = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(REPO))
 
-from service.api.decode import rgb_size  # noqa: E402
-from service.api.handler import segment_view  # noqa: E402
-from service.api.pipeline import (  # noqa: E402
-    SegmentParams,
-    StageTimer,
-    depth_input,
-    rgb_input,
-    run_segment,
-)
-from service.api.rle import masks_to_rles  # noqa: E402
 from service.api.schemas import SegmentResponse  # noqa: E402
-from service.inference.session import OnnxModel  # noqa: E402
+from service.contract import Condition  # noqa: E402
+from service.dataplane.decode import rgb_size  # noqa: E402
+from service.dataplane.inputs import depth_input, rgb_input  # noqa: E402
+from service.dataplane.result import SegmentParams  # noqa: E402
+from service.dataplane.rle import masks_to_rles  # noqa: E402
+from service.dataplane.segment import run_segment  # noqa: E402
+from service.dataplane.timing import StageTimer  # noqa: E402
+from service.inference.provenance import file_sha256, load_risk_model  # noqa: E402
+from service.inference.session import (  # noqa: E402
+    ModelLoadError,
+    ModelOutput,
+    OnnxModel,
+    PassOutput,
+)
+from service.perception.calibration import Intrinsics  # noqa: E402
 from service.perception.consistency import mc_scores  # noqa: E402
+from service.perception.risk import RiskModel  # noqa: E402
 from service.settings import Settings  # noqa: E402
+
+SAMPLE_INTRINSICS = Intrinsics(286.02055158979795, 286.02055158979795, 159.5, 119.5, 320, 240)
 
 
 @functools.cache
@@ -83,11 +94,15 @@ def medians(rows: list[dict[str, float]]) -> dict[str, float]:
     return {k: statistics.median(r[k] for r in rows) for k in rows[0]}
 
 
-def bench_overhead(model: OnnxModel, settings: Settings, reps: int) -> dict[str, dict]:
+def bench_overhead(
+    model: OnnxModel, settings: Settings, risk: RiskModel | None, reps: int
+) -> dict[str, dict]:
     """Stage medians of a 480x640 request, per RGB upload format."""
     params = request_params(model)
     runs = {
-        fmt: functools.partial(_timed_request, model, settings, params, *load_scene(480, 640, fmt))
+        fmt: functools.partial(
+            _timed_request, model, settings, params, *load_scene(480, 640, fmt), risk
+        )
         for fmt in (".png", ".jpg")
     }
     out = {}
@@ -115,28 +130,143 @@ def bench_input_chains(settings: Settings, model: OnnxModel, reps: int) -> dict[
     runs = {
         "RGB PNG": lambda: with_total(rgb_input(png_rgb, frame, settings, w, h).timer),
         "RGB JPEG": lambda: with_total(rgb_input(jpeg_rgb, frame, settings, w, h).timer),
-        "depth PNG": lambda: with_total(depth_input(depth, frame, settings, params, w, h).timer),
+        "depth PNG": lambda: with_total(
+            depth_input(depth, frame, settings, params.depth_scale, w, h).timer
+        ),
     }
     return {name: medians(rows) for name, rows in interleaved(runs, reps).items()}
 
 
 def _timed_request(
-    model: OnnxModel, settings: Settings, params: SegmentParams, rgb: bytes, depth: bytes
+    model: OnnxModel,
+    settings: Settings,
+    params: SegmentParams,
+    rgb: bytes,
+    depth: bytes,
+    risk: RiskModel | None = None,
 ) -> dict[str, float]:
     t0 = time.perf_counter()
-    result = run_segment(model, settings, params, rgb, depth, "bench")
+    result = run_segment(model, settings, params, rgb, depth, "bench", risk)
     t1 = time.perf_counter()
-    view = segment_view(result)
+    body = SegmentResponse.from_result(result)
     t2 = time.perf_counter()
-    SegmentResponse.model_validate({**view, "timings_ms": {}}).model_dump_json()
+    body.model_dump_json()
     t3 = time.perf_counter()
     return {
+        "geometry": 0.0,
         **result.timings,
         "encode": t2 - t1,
         "json": t3 - t2,
         "total": t3 - t0,
         "n_objects": float(len(result.objects)),
+        "n_picks": float(len(result.pick_order)),
     }
+
+
+class PaddedModel:
+    """The real model, with its fused pass topped up to ``n`` detections from its RGB-only and
+    depth-only passes (real boxes and masks of the same scene; their scores set to the lowest
+    fused score). The bundled model finds at most ~19 objects in any simulated scene (17 in
+    the sample); the 3D goal is stated at 20. Everything after the model runs on them."""
+
+    def __init__(self, model: OnnxModel, n: int) -> None:
+        self.model, self.n, self.info = model, n, model.info
+
+    def run(
+        self, rgb: np.ndarray | None, depth: np.ndarray | None, presence: tuple[float, float]
+    ) -> ModelOutput:  # the SegmentationModel protocol
+        out = self.model.run(rgb, depth, presence)
+        fused = out.passes[Condition.FUSED]
+        keep = fused.scores >= self.info.score_threshold
+        extra = [out.passes[c] for c in (Condition.RGB_ONLY, Condition.DEPTH_ONLY)]
+        boxes = np.concatenate([fused.boxes[keep], *(p.boxes for p in extra)])[: self.n]
+        masks = np.concatenate([fused.masks[keep], *(p.masks for p in extra)])[: self.n]
+        low = float(fused.scores[keep].min()) if keep.any() else 0.99
+        scores = np.concatenate([fused.scores[keep], np.full(len(boxes), low)])[: len(boxes)]
+        passes = dict(out.passes)
+        passes[Condition.FUSED] = PassOutput(boxes, scores.astype(np.float32), masks)
+        return ModelOutput(passes, out.gate_weights)
+
+
+def bench_geometry(
+    model: OnnxModel, settings: Settings, risk: RiskModel | None, reps: int, n: int = 20
+) -> dict[str, float]:
+    """The 3D step at 480x640 with ``n`` objects: per run, its stage time over the request's
+    server time (the pipeline, the response model and its JSON), and the request with
+    intrinsics against the same request without them (3D off), interleaved."""
+    rgb, depth = load_scene(480, 640, ".png")
+    padded = PaddedModel(model, n)
+    base = request_params(model)
+    on = SegmentParams(
+        base.score_threshold, base.mc_mask_threshold, base.mc_box_threshold, None, False,
+        SAMPLE_INTRINSICS,
+    )  # fmt: skip
+    run_on = functools.partial(_timed_request, padded, settings, on, rgb, depth, risk)
+    run_off = functools.partial(_timed_request, padded, settings, base, rgb, depth, risk)
+    run_on(), run_off()  # warm
+    on_rows, off_rows = [], []
+    for i in range(reps):  # pairs in alternating order (ABBA), so neither always goes first
+        if i % 2:
+            off_rows.append(run_off())
+            on_rows.append(run_on())
+        else:
+            on_rows.append(run_on())
+            off_rows.append(run_off())
+    return {
+        "n_objects": on_rows[0]["n_objects"],
+        "n_picks": statistics.median(r["n_picks"] for r in on_rows),
+        "geometry_ms": statistics.median(r["geometry"] for r in on_rows) * 1e3,
+        "total_ms": statistics.median(r["total"] for r in on_rows) * 1e3,
+        "share": statistics.median(r["geometry"] / r["total"] for r in on_rows),
+        # On a shared machine the fastest run is the least disturbed one, stage and request.
+        "min_geometry_ms": min(r["geometry"] for r in on_rows) * 1e3,
+        "min_total_ms": min(r["total"] for r in on_rows) * 1e3,
+        # Paired, round by round: what the 3D adds to the request outside the model (JSON and
+        # any indirect cost included); the model's own jitter under load (tens of ms) is left
+        # out, it would swamp a difference of a few ms.
+        "added_ms": statistics.median(
+            (a["total"] - a["inference"] - b["total"] + b["inference"]) * 1e3
+            for a, b in zip(on_rows, off_rows, strict=True)
+        ),
+        "added_share": statistics.median(
+            (a["total"] - a["inference"] - b["total"] + b["inference"]) / b["total"]
+            for a, b in zip(on_rows, off_rows, strict=True)
+        ),
+        "json_added_ms": statistics.median(
+            (a["encode"] + a["json"] - b["encode"] - b["json"]) * 1e3
+            for a, b in zip(on_rows, off_rows, strict=True)
+        ),
+        "off_geometry_ms": statistics.median(r["geometry"] for r in off_rows) * 1e3,
+    }
+
+
+def print_geometry(g: dict[str, float], reps: int) -> None:
+    print(
+        f"\n[4] 3D step, 480x640 fused request, {g['n_objects']:.0f} objects "
+        f"({g['n_picks']:.0f} in the pick order), median of {reps}:"
+    )
+    print(
+        f"    geometry stage {g['geometry_ms']:.2f} ms of {g['total_ms']:.1f} ms server time = "
+        f"{g['share']:.1%} (goal <= 5%); with 3D off the stage takes {g['off_geometry_ms']:.2f} ms"
+    )
+    print(
+        f"    fastest runs: geometry {g['min_geometry_ms']:.2f} ms of {g['min_total_ms']:.1f} ms "
+        f"= {g['min_geometry_ms'] / g['min_total_ms']:.1%}"
+    )
+    print(
+        f"    request with intrinsics vs without, paired, outside the model: "
+        f"{g['added_ms']:+.2f} ms = {g['added_share']:+.1%} of the request (of which response "
+        f"model + JSON {g['json_added_ms']:+.2f} ms)"
+    )
+
+
+def load_risk(settings: Settings) -> tuple[Settings, RiskModel | None]:
+    """The model's risk model, as the service loads it; the MC policy when there is none."""
+    try:
+        return settings, load_risk_model(settings, file_sha256(settings.model_path))
+    except ModelLoadError as exc:
+        print(f"note: {exc}; using MMRNET_SAFETY_POLICY=mc", file=sys.stderr)
+        return settings.model_copy(update={"safety_policy": "mc"}), None
 
 
 def bench_mc(n: int, reps: int) -> tuple[float, float]:
@@ -264,9 +394,10 @@ def main() -> int:
     ap.add_argument("--reps", type=int, default=10)
     ap.add_argument("--seconds", type=float, default=15.0, help="per throughput measurement")
     ap.add_argument("--clients", type=int, default=4)
+    ap.add_argument("--only-3d", action="store_true", help="run section 4 alone")
     args = ap.parse_args()
 
-    settings = Settings(model_path=args.model, intra_op_threads=args.threads)
+    settings, risk = load_risk(Settings(model_path=args.model, intra_op_threads=args.threads))
     cv2.setNumThreads(settings.opencv_threads)  # as the service's lifespan does
     model = OnnxModel(args.model, intra_op_threads=args.threads)
     model.warmup(2)
@@ -275,15 +406,18 @@ def main() -> int:
         f"model {info.name} {info.version} ({info.variant}), input {info.input_width}x"
         f"{info.input_height}, {args.threads} intra-op threads, {os.cpu_count()} CPUs"
     )
+    if args.only_3d:
+        print_geometry(bench_geometry(model, settings, risk, args.reps), args.reps)
+        return 0
 
-    overhead = bench_overhead(model, settings, args.reps)
+    overhead = bench_overhead(model, settings, risk, args.reps)
     png, jpg = overhead[".png"], overhead[".jpg"]
     print(
         f"\n[1] 480x640 request, {png['n_objects']:.0f} objects, 16-bit PNG depth, median of "
         f"{args.reps} (ms):"
     )
     print(f"    {'stage':12s} {'RGB PNG':>8s} {'RGB JPEG':>9s}")
-    stages = ("decode", "health", "preprocess", "inference", "postprocess", "consistency")
+    stages = ("decode", "health", "preprocess", "inference", "postprocess", "consistency", "risk")
     for k in (*stages, "encode", "json", "total"):
         print(f"    {k:12s} {png[k] * 1e3:8.2f} {jpg[k] * 1e3:9.2f}")
     for name, o in (("RGB PNG", png), ("RGB JPEG", jpg)):
@@ -306,6 +440,8 @@ def main() -> int:
         f"passes {enc:.2f} ms; MC score (box + mask) {mc:.2f} ms"
     )
 
+    geometry = bench_geometry(model, settings, risk, args.reps)
+
     raw = raw_model_rate(model, args.seconds)
     del model  # free the cores for the server
     print(f"\n[3] saturation, {args.clients} clients, one uvicorn worker:")
@@ -325,6 +461,7 @@ def main() -> int:
             f"    HTTP, max_concurrency {concurrency} x {threads} intra-op threads: "
             f"{rps:6.2f} requests/s = {rps / raw:.2f} of the raw model rate (codes {codes})"
         )
+    print_geometry(geometry, args.reps)
     return 0
 
 

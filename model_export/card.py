@@ -46,6 +46,10 @@ ONNX opset {onnx_opset}, {size_mib} MiB
 ## Evaluation (`mmrnet eval`)
 
 {evaluation}
+
+## Pick risk (`mmrnet fit-risk`)
+
+{pick_risk}
 """
 SNAPSHOT = " (a snapshot: the run's schedule was not finished)"
 SEGMENTS = """\
@@ -70,6 +74,23 @@ SPLIT = """\
 {rows}{mc}"""
 AP_ROW = "| {label} | {box_ap:.1f} | {mask_ap:.1f} |"
 IMAGE_MC = "\n\nImage MC score: box {image_box:.3f}, mask {image_mask:.3f}"
+PICK_RISK = """\
+Command: `{command}`
+
+`{file}`: unsafe at risk >= {threshold:.3f}, the operating point chosen by the rule "{rule}".
+On the fit split ({fit_detections} detections, {fit_bad:.0%} bad), out of fold, it flags \
+{fit_caught:.0%} of bad and {fit_good:.0%} of good detections. A detection is bad when its best \
+mask IoU with ground truth is below 0.5.
+
+| split | detections (bad) | AUROC risk | AUROC confidence | AUROC mask MC | risk gain [95% CI] \
+| bad flagged | good flagged | MC policy: bad / good flagged | ECE |
+|---|---|---|---|---|---|---|---|---|---|
+{rows}"""
+PICK_RISK_ROW = (
+    "| {split} | {detections} ({bad:.0%}) | {risk:.3f} | {confidence:.3f} | {mc:.3f} | "
+    "{gain:+.3f} [{lo:+.3f}, {hi:+.3f}] vs {baseline} | {caught:.0%} | {good:.0%} | "
+    "{mc_caught:.0%} / {mc_good:.0%} | {ece:.3f} |"
+)
 
 
 def dataset_info(root: Path) -> dict[str, Any]:
@@ -191,6 +212,46 @@ def render_card(card: dict[str, Any]) -> str:
         parity=json.dumps(card.get("onnx_parity")),
         segments=_segments_md(card_segments(card)),
         evaluation=_evaluation_md(card.get("evaluation") or {}),
+        pick_risk=_pick_risk_md(card.get("pick_risk")),
+    )
+
+
+def _pick_risk_md(risk: dict[str, Any] | None) -> str:
+    if not risk:
+        return "Not fitted yet."
+    rows = []
+    for split, r in risk["splits"].items():
+        gain = r["gain_over_best_baseline"]
+        rows.append(
+            PICK_RISK_ROW.format(
+                split=split,
+                detections=r["detections"],
+                bad=r["bad_share"],
+                risk=r["auroc"]["risk"],
+                confidence=r["auroc"]["confidence"],
+                mc=r["auroc"]["mc_mask"],
+                gain=gain["gain"],
+                lo=gain["ci95"][0],
+                hi=gain["ci95"][1],
+                baseline=gain["baseline"],
+                caught=r["at_operating_point"]["bad_flagged"],
+                good=r["at_operating_point"]["good_flagged"],
+                mc_caught=r["mc_policy_at_threshold"]["bad_flagged"],
+                mc_good=r["mc_policy_at_threshold"]["good_flagged"],
+                ece=r["ece"],
+            )
+        )
+    fit = risk["fit"]
+    return PICK_RISK.format(
+        command=risk["command"],
+        file=risk["file"],
+        threshold=risk["threshold"],
+        rule=risk["rule"],
+        fit_detections=fit["detections"],
+        fit_bad=fit["bad_share"],
+        fit_caught=fit["out_of_fold_at_operating_point"]["bad_flagged"],
+        fit_good=fit["out_of_fold_at_operating_point"]["good_flagged"],
+        rows="\n".join(rows),
     )
 
 

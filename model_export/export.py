@@ -38,6 +38,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="compare onnxruntime with eager torch on scenes of this split; record it in the card",
     )
     parser.add_argument("--verify-scenes", type=int, default=5, help="scenes used by --verify")
+    parser.add_argument(
+        "--weights",
+        type=Path,
+        metavar="PATH",
+        help="also write the weights (float16, the schedule's segments in their metadata) for "
+        "`mmrnet train --init-from`; the model is rounded to float16 before export, so these "
+        "weights reproduce the ONNX file exactly",
+    )
     add_test_time_arguments(parser)
 
 
@@ -46,6 +54,10 @@ def run(args: argparse.Namespace) -> int:
     from model_export.checkpoint.load import load_checkpoint
 
     model, meta = load_checkpoint(args.checkpoint, test_time_overrides(args))
+    if args.weights:
+        from model_export.weights import round_to_float16
+
+        round_to_float16(model)
     conditions = CONDITIONS if args.passes == "all" else (Condition.FUSED,)
     name = args.name or args.out.stem
     export_onnx(model, args.out, conditions, name, args.version)
@@ -58,6 +70,17 @@ def run(args: argparse.Namespace) -> int:
     if args.verify:
         card["onnx_parity"] = verify_parity(model, args.out, args.verify, args.verify_scenes)
         print(f"onnxruntime vs eager torch: {card['onnx_parity']}")
+    if args.weights:
+        from model_export.weights import save_weights
+
+        card["weights"] = {"file": args.weights.name, "float16": True}
+        metadata = {
+            "source": f"{args.checkpoint} step {meta.get('step')}, exported as {args.out.name}",
+            "onnx_sha256": card["sha256"],
+            "segments": card["training"].get("segments", []),
+        }
+        save_weights(model.state_dict(), args.weights, metadata, model.config)
+        print(f"wrote {args.weights} ({args.weights.stat().st_size / 2**20:.1f} MiB)")
     write_card(card, card_path)
     print(f"wrote {args.out} ({args.out.stat().st_size / 2**20:.1f} MiB) and {card_path}")
     return 0

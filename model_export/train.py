@@ -26,7 +26,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--data", required=True, type=Path, help="training split directory")
     parser.add_argument("--val", type=Path, help="validation split directory (periodic AP)")
     parser.add_argument("--out", required=True, type=Path, help="run directory (checkpoints, logs)")
-    parser.add_argument("--variant", default="gated", choices=["rgb", "depth", "concat", "gated"])
+    parser.add_argument(
+        "--variant",
+        default="gated",
+        choices=["rgb", "depth", "concat", "gated"],
+        help="gated: the paper's soft-gate fusion; concat: UOAIS-style; rgb/depth: one backbone",
+    )
     parser.add_argument("--profile", default="cpu", choices=sorted(PROFILES))
     parser.add_argument("--steps", type=int, help="training iterations (default: the profile's)")
     parser.add_argument("--batch-size", type=int, help="scenes per iteration and process")
@@ -45,7 +50,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="probabilities of the dynamic-ensemble conditions",
     )
     parser.add_argument("--size", default=f"{SIZE[0]}x{SIZE[1]}", help="model input HxW")
-    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument(
+        "--seed", type=int, default=0, help="seed of the weights, data order and conditions"
+    )
     parser.add_argument("--threads", type=int, default=2, help="torch CPU threads")
     parser.add_argument("--resume", action="store_true", help="continue from OUT/last.pt")
     parser.add_argument("--limit", type=int, help="use only the first N training scenes")

@@ -33,11 +33,12 @@ def recover_state_dict(onnx_path: str | Path, config: ModelConfig | Mapping[str,
 
     Constant folding strips most initializers of their torch names (``onnx::Mul_N``), so a
     probe model with distinct random parameters is exported the same way (the file's passes;
-    GroupNorm in torch's own form, Reshape -> InstanceNormalization -> Reshape -> Mul -> Add,
-    as 0.2.0 was exported); each probe initializer is paired with the one in the same place
-    of ``onnx_path`` and traced back to its parameter by exact value. The soft gates export
-    only ``gate_rgb - gate_depth`` (``fusion.py``): the difference goes to the RGB gate, zeros
-    to the depth gate, which computes the same. ``ValueError`` if the graphs differ or a
+    GroupNorm in the form the file has: torch's own, Reshape -> InstanceNormalization ->
+    Reshape -> Mul -> Add, as 0.2.0 was exported, or ``norm.py``'s); each probe initializer
+    is paired with the one in the same place of ``onnx_path`` and traced back to its
+    parameter by exact value. The soft gates export only ``gate_rgb - gate_depth``
+    (``fusion.py``): the difference goes to the RGB gate, zeros to the depth gate, which
+    computes the same. ``ValueError`` if the graphs differ or a
     parameter is not recovered.
     """
     import onnx
@@ -45,6 +46,8 @@ def recover_state_dict(onnx_path: str | Path, config: ModelConfig | Mapping[str,
 
     config = config if isinstance(config, ModelConfig) else ModelConfig(**config)
     target = onnx.load(str(onnx_path))
+    # 0.2.0 has torch's GroupNorm form (InstanceNormalization); later exports the faster one.
+    torch_form = any(n.op_type == "InstanceNormalization" for n in target.graph.node)
     meta = {p.key: p.value for p in target.metadata_props}
     passes = tuple(meta.get("passes", "fused,rgb,depth").split(","))
     probe_model = build_model(config).eval()
@@ -54,7 +57,8 @@ def recover_state_dict(onnx_path: str | Path, config: ModelConfig | Mapping[str,
             p.copy_(torch.randn(p.shape, generator=generator) * 0.05)
     with tempfile.TemporaryDirectory() as tmp:
         path = Path(tmp) / "probe.onnx"
-        with mock.patch.object(GroupNorm, "forward", torch.nn.GroupNorm.forward):
+        form = torch.nn.GroupNorm.forward if torch_form else GroupNorm.forward
+        with mock.patch.object(GroupNorm, "forward", form):
             export_onnx(probe_model, path, passes, "probe", "0")
         probe = onnx.load(str(path))
 
@@ -157,6 +161,17 @@ def _index(graph: Any) -> tuple[set[str], dict[str, Any], dict[str, str]]:
 def _subgraphs(node: Any) -> list[Any]:
     """A node's subgraphs (an If node's branches)."""
     return [g for a in node.attribute for g in ([a.g] if a.HasField("g") else a.graphs)]
+
+
+def round_to_float16(model: torch.nn.Module) -> None:
+    """Round every floating parameter and buffer to float16 precision, in place (kept float32).
+
+    An export made after this is reproduced exactly by the float16 weights file.
+    """
+    with torch.no_grad():
+        for tensor in [*model.parameters(), *model.buffers()]:
+            if tensor.is_floating_point():
+                tensor.copy_(tensor.half().float())
 
 
 def save_weights(

@@ -32,8 +32,22 @@ COMMANDS: dict[str, tuple[str, str]] = {
         "model_export.risk.sweep",
         "measure silent sensor faults through the service's dataplane",
     ),
+    "geometry-eval": (
+        "model_export.geometry_eval",
+        "measure the served 3D (centroids, normals) against the simulator's ground truth",
+    ),
     "serve": ("service.api.serve", "run the HTTP inference service"),
 }
+
+
+class HelpFormatter(argparse.ArgumentDefaultsHelpFormatter):
+    """Shows an option's default once: not when its help already says it, nor when it is None."""
+
+    def _get_help_string(self, action: argparse.Action) -> str:
+        text = action.help or ""
+        if "default" in text or action.default in (None, False, argparse.SUPPRESS):
+            return text
+        return super()._get_help_string(action) or text
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -53,7 +67,7 @@ def build_parser() -> argparse.ArgumentParser:
             name,
             help=help_text,
             description=(module.__doc__ or help_text).strip().splitlines()[0],
-            formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+            formatter_class=HelpFormatter,
         )
         module.add_arguments(cmd)
         cmd.set_defaults(_run=module.run)

@@ -41,10 +41,11 @@ class Settings(BaseSettings):
     # Detections below this take no part in the response or MC; `mmrnet eval` uses the same
     # default, so offline MC figures describe what the service returns. None: the model's own.
     score_threshold: float | None = Field(0.5, ge=0, le=1)
-    # With both modalities: "risk" (default) judges each object by its calibrated pick risk
-    # against the operating point fitted with the model (its <model>.risk.json); "mc" by the
-    # MC thresholds below, the paper's rule. docs/api.md says why risk is the default.
-    safety_policy: Literal["risk", "mc"] = "risk"
+    # With both modalities: "mc" (default) judges each object by the MC thresholds below, the
+    # paper's rule; "risk" by its calibrated pick risk against the operating point fitted with
+    # the model (its <model>.risk.json). Model 0.3.0's risk does not beat confidence on unseen
+    # splits (its card), so it is opt-in until it does; docs/api.md has the figures.
+    safety_policy: Literal["risk", "mc"] = "mc"
     # The risk model; None = beside the ONNX model as <model stem>.risk.json.
     risk_path: Path | None = None
     # From docs/study/report.md: the lowest threshold that flags >= 80% of bad detections on
@@ -107,16 +108,68 @@ class Settings(BaseSettings):
     overlay_max_side: int = Field(1024, ge=64)
     overlay_cache_bytes: int = Field(32 * 1024 * 1024, ge=0)
 
+    # --- 3D for the robot cell (docs/api.md, "3D per object") -----------------------------
+    # Camera intrinsics used when a request sends none: JSON {"fx", "fy", "cx", "cy"} in
+    # pixels of the uploaded image, or with "width" and "height" (the size they were
+    # calibrated at) to be scaled to each upload. Unset: no 3D unless the request sends them.
+    intrinsics: dict[str, float] | None = None
+    # Camera-to-robot-base 4x4 rigid transform (metres), used when a request sends none:
+    # points then also come back in the robot's frame.
+    camera_to_robot: list[list[float]] | None = None
+    # A suction cup of this radius must fit inside the mask on a patch whose points lie
+    # within pick_flatness_mm (RMS) of a plane; ~2-3x the depth noise of a good RGB-D camera
+    # at 1 m, below the sagitta of a 1 cm disc on a box's edge.
+    pick_cup_radius_m: float = Field(0.01, gt=0, le=0.2)
+    pick_flatness_mm: float = Field(3.0, gt=0)
+    # Below this share of mask pixels with valid depth there is no pick point (not a guess).
+    pick_min_valid_fraction: float = Field(0.5, ge=0, le=1)
+    # pick_order: objects whose risk falls in the same band of this width count as equally
+    # risky and are ordered top-most first.
+    pick_risk_band: float = Field(0.05, gt=0, le=1)
+
     # --- access, observability, dashboard -----------------------------------------------
     api_key: SecretStr | None = None
     latency_slo_s: float = Field(0.5, gt=0)  # becomes a histogram bucket edge
     request_window: int = Field(100, ge=0)
     dashboard_dir: Path = REPO_ROOT / "dashboard"
 
+    # --- capture for labelling (docs/operations.md, "Capture"; off without a directory) ---
+    # Requests whose image mask MC is below capture_mc_threshold, or with an object whose pick
+    # risk reaches capture_risk_threshold, plus capture_sample_fraction of the rest (so the
+    # set is not only failures), are stored with both inputs in the dataset layout.
+    capture_dir: Path | None = None
+    # 0.5: the MMRNetImageMCLow threshold; clean frames of the bundled model sit near 0.75.
+    capture_mc_threshold: float = Field(0.5, ge=0, le=1)
+    # 0.5: more likely bad than good. The operating point (0.127) would keep most frames.
+    capture_risk_threshold: float = Field(0.5, ge=0, le=1)
+    capture_sample_fraction: float = Field(0.01, ge=0, le=1)
+    capture_max_count: int = Field(1000, ge=1)  # scenes kept; the oldest go first
+    capture_max_bytes: int = Field(1024**3, ge=1024 * 1024)  # image + response bytes kept
+    # Captures waiting for the writer; beyond it they are dropped (and counted), never waited
+    # for. Each holds its two uploads, so this also bounds the memory capture may take.
+    capture_queue_size: int = Field(8, ge=1)
+
     @model_validator(mode="after")
     def _check_depth_range(self) -> Settings:
         if self.depth_min_m >= self.depth_max_m:
             raise ValueError("depth_min_m must be below depth_max_m")
+        return self
+
+    @model_validator(mode="after")
+    def _check_calibration(self) -> Settings:
+        # Checked at start-up, so a bad default fails the deploy rather than every request.
+        from service.perception.calibration import parse_intrinsics, parse_rigid_transform
+
+        if self.intrinsics is not None:
+            try:
+                parse_intrinsics(self.intrinsics)
+            except ValueError as exc:
+                raise ValueError(f"MMRNET_INTRINSICS: {exc}") from None
+        if self.camera_to_robot is not None:
+            try:
+                parse_rigid_transform(self.camera_to_robot)
+            except ValueError as exc:
+                raise ValueError(f"MMRNET_CAMERA_TO_ROBOT: {exc}") from None
         return self
 
 

@@ -153,6 +153,32 @@ def test_invalid_field_values(client, scene_files, data) -> None:
     assert_error(post(client, data, **scene_files), 422, "invalid_field")
 
 
+@pytest.mark.parametrize(
+    ("data", "code", "words"),
+    [
+        ({"intrinsics": '{"fx": 300, "fy": 300, "cx": 160}'}, "invalid_intrinsics", "missing"),
+        ({"intrinsics": "300, 300, 900, 100"}, "invalid_intrinsics", "outside the"),
+        ({"intrinsics": "fx=300"}, "invalid_intrinsics", "numbers"),
+        (
+            {"intrinsics": "300, 300, 159.5, 119.5", "camera_to_robot": "[[2,0,0,0],[0,2,0,0]]"},
+            "invalid_camera_to_robot",
+            "4x4",
+        ),
+        ({"camera_to_robot": " ".join(["1 0 0 0"] * 4)}, "invalid_camera_to_robot", "last row"),
+        (
+            {"camera_to_robot": "[[1,0,0,0],[0,1,0,0],[0,0,1,0],[0,0,0,1]]"},
+            "invalid_intrinsics",
+            "camera_to_robot needs camera intrinsics",
+        ),
+    ],
+)
+def test_bad_calibration_is_a_422_naming_the_field(client, scene_files, data, code, words) -> None:
+    r = post(client, data, **scene_files)
+    assert_error(r, 422, code)
+    message = r.json()["error"]["message"]
+    assert message.startswith(code.removeprefix("invalid_") + ": ") and words in message
+
+
 def test_not_multipart(client, scene_files) -> None:
     r = client.post(
         "/v1/segment", content=scene_files["rgb"], headers={"content-type": "image/png"}

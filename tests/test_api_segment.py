@@ -301,3 +301,105 @@ def test_stage_timer_adds_side_by_side_stages_at_their_slowest() -> None:
     main.add_slowest(rgb, depth)
     assert main.times == pytest.approx({"decode": 0.007, "health": 0.0003, "preprocess": 0.003})
     assert list(main.times) == ["decode", "health", "preprocess"]
+
+
+# --- 3D per object (docs/api.md, "3D per object") ------------------------------------------
+
+# The sample scene's camera, from tests/data/sample/annotations.json.
+SAMPLE_INTRINSICS = {"fx": 286.02055158979795, "fy": 286.02055158979795, "cx": 159.5, "cy": 119.5}
+
+
+def test_3d_per_object_and_pick_order(client, sample_scene) -> None:
+    files, annotations = sample_scene
+    body = post(client, {"intrinsics": json.dumps(SAMPLE_INTRINSICS)}, **files).json()
+    assert body["geometry_unavailable"] is None
+    assert (
+        body["camera"]["intrinsics_source"] == "request"
+        and body["camera"]["camera_to_robot"] is None
+    )
+    assert "geometry" in body["timings_ms"]
+    objects = {o["id"]: o for o in body["objects"]}
+    with_pick = [o for o in objects.values() if o["geometry"]["pick"] is not None]
+    assert len(with_pick) >= 0.6 * len(objects)  # a floor: 13 of 13 with the bundled model
+    for o in objects.values():
+        g = o["geometry"]
+        assert o["verdict"] == ("safe" if o["pick_safe"] else "unsafe")  # fused mode
+        assert 0 <= g["valid_depth_fraction"] <= 1 and g["robot"] is None
+        if g["centroid_m"] is not None:
+            assert 0.3 < g["centroid_m"][2] < 1.5  # the sample's bin is ~0.65 m away
+        p = g["pick"]
+        if p is None:
+            assert g["pick_unavailable"] in {
+                "too_little_valid_depth",
+                "no_room_for_gripper",
+                "no_flat_patch",
+            }
+            continue
+        u, v = p["pixel"]
+        mask = decode_rle([o["mask"]])[0]
+        assert mask[round(v), round(u)], "the pick point lies on the object"
+        n = np.asarray(p["normal"])
+        assert abs(np.linalg.norm(n) - 1) < 1e-3 and n @ np.asarray(p["point_m"]) < 0
+        np.testing.assert_allclose(p["approach"], -n, atol=1e-4)
+        assert p["clearance_m"] >= 0.009 and p["flatness_mm"] <= 3.0
+    # pick_order: the pick-safe objects with a pick point, least risky band first, then top-most
+    eligible = {i for i, o in objects.items() if o["pick_safe"] and o["geometry"]["pick"]}
+    order = body["pick_order"]
+    assert set(order) == eligible and len(order) >= 1
+    keys = [
+        (int(objects[i]["risk"] // 0.05), objects[i]["geometry"]["pick"]["point_m"][2])
+        for i in order
+    ]
+    assert keys == sorted(keys)
+    # Centroids near the ground truth of the objects they match (the full check: geometry-eval).
+    truth_ok = matched_objects(list(objects.values()), annotations) >= MATCH_FLOOR["fused"]
+    assert truth_ok
+
+
+def test_3d_in_the_robot_frame_and_from_the_settings(make_client, sample_scene) -> None:
+    files, _ = sample_scene
+    to_robot = [[0, -1, 0, 0.4], [-1, 0, 0, 0.1], [0, 0, -1, 0.9], [0, 0, 0, 1]]  # looking down
+    intrinsics = {**SAMPLE_INTRINSICS, "fx": 572.04, "fy": 572.04, "cx": 319.5, "cy": 239.5}
+    c = make_client(intrinsics={**intrinsics, "width": 640, "height": 480})  # scaled to 320x240
+    body = post(c, {"camera_to_robot": json.dumps(to_robot)}, **files).json()
+    assert body["camera"]["intrinsics_source"] == "settings"
+    assert body["camera"]["intrinsics"] == pytest.approx(SAMPLE_INTRINSICS, abs=1e-3)
+    assert body["camera"]["camera_to_robot_source"] == "request"
+    t = np.asarray(to_robot, float)
+    for o in body["objects"]:
+        g = o["geometry"]
+        if g["centroid_m"] is None:
+            continue
+        robot = g["robot"]
+        expected = t[:3, :3] @ np.asarray(g["centroid_m"]) + t[:3, 3]
+        np.testing.assert_allclose(robot["centroid_m"], expected, atol=2e-4)
+        if g["pick"] is not None:
+            np.testing.assert_allclose(robot["normal"], t[:3, :3] @ g["pick"]["normal"], atol=2e-4)
+            assert robot["approach"][2] < 0  # the camera looks down: the tool moves down (z up)
+
+
+def test_no_3d_without_intrinsics_or_depth(client, scene_files) -> None:
+    body = post(client, **scene_files).json()  # no intrinsics, none configured
+    assert body["geometry_unavailable"] == "no_intrinsics" and body["camera"] is None
+    assert body["pick_order"] == [] and all(o["geometry"] is None for o in body["objects"])
+    data = {"intrinsics": json.dumps(SAMPLE_INTRINSICS)}
+    body = post(client, data, rgb=scene_files["rgb"]).json()
+    assert body["mode"] == "rgb_only" and body["geometry_unavailable"] == "no_depth"
+    assert all(o["verdict"] == "degraded" and o["geometry"] is None for o in body["objects"])
+
+
+def test_overlay_views_and_request_detail(client, scene_files) -> None:
+    data = {"intrinsics": json.dumps(SAMPLE_INTRINSICS)}
+    posted = client.post("/v1/segment/overlay", files=files_of(**scene_files), data=data)
+    rid = posted.headers["x-mmrnet-request-id"]
+    verdict = client.get(f"/v1/requests/{rid}/overlay.png")
+    passes = client.get(f"/v1/requests/{rid}/overlay.png?view=passes")
+    assert verdict.content == posted.content  # the default view, served from the cache
+    assert passes.status_code == 200 and passes.content != verdict.content
+    assert client.get(f"/v1/requests/{rid}/overlay.png?view=passes").content == passes.content
+    assert client.get(f"/v1/requests/{rid}/overlay.png?view=nope").status_code == 422
+    detail = client.get(f"/v1/requests/{rid}").json()
+    assert detail["camera"]["intrinsics_source"] == "request"
+    assert detail["pick_order"] and detail["geometry_unavailable"] is None
+    assert all(o["verdict"] in ("safe", "unsafe") for o in detail["objects"])
+    assert any(o["geometry"]["pick"] for o in detail["objects"])

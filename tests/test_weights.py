@@ -118,18 +118,31 @@ def test_save_weights_round_trip_in_float16(tmp_path: Path) -> None:
         save_weights({"big": torch.tensor([1e6])}, tmp_path / "big.pt", {}, {})
 
 
-def test_committed_weights_are_the_bundled_model() -> None:
-    if not WEIGHTS.is_file():
-        pytest.skip(f"{WEIGHTS} not written yet")
+@pytest.mark.slow
+def test_committed_weights_reproduce_the_bundled_model(tmp_path: Path) -> None:
+    """Provenance: the committed weights, exported now, give the bundled ONNX's outputs bit for
+    bit, and both name the same training segments."""
+    from arch_fixture import run_onnx
+
+    from model_export.export import export_onnx
     from model_export.model import ModelConfig, build_model
+    from service.contract import CONDITIONS
 
     assert WEIGHTS.stat().st_size <= 30 * 2**20
     state, config, metadata = load_weights(WEIGHTS)
     card = json.loads(BUNDLED.with_suffix(".json").read_text())
     assert config == ModelConfig(**card["model"]).to_dict()
-    assert hashlib.sha256(BUNDLED.read_bytes()).hexdigest() in metadata["source"]
-    assert metadata["steps"] == card["training"]["steps"]
-    build_model(ModelConfig(**config)).load_state_dict(state)  # strict: every key, every shape
+    assert metadata["onnx_sha256"] == hashlib.sha256(BUNDLED.read_bytes()).hexdigest()
+    assert metadata["segments"] == card["training"]["segments"]
+    assert sum(s["steps"] for s in metadata["segments"]) == card["training"]["steps"]
+    model = build_model(ModelConfig(**config)).eval()
+    model.load_state_dict(state)  # strict: every key, every shape
+    path = tmp_path / "reexported.onnx"
+    export_onnx(model, path, CONDITIONS, card["name"], card["version"])
+    ours, bundled = run_onnx(path), run_onnx(BUNDLED)
+    assert sum(len(v) for k, v in bundled.items() if k.endswith("_scores")) > 10
+    for key, value in bundled.items():
+        assert np.array_equal(ours[key], value), key
 
 
 def test_load_init_weights_reads_a_trainer_checkpoint(tmp_path: Path) -> None:

@@ -51,9 +51,14 @@ export const api = {
   model: () => getJson("/v1/model"),
   requests: (limit) => getJson(`/v1/requests?limit=${encodeURIComponent(limit)}`),
   request: (id) => getJson(`/v1/requests/${encodeURIComponent(id)}`),
-  /** The overlay PNG as an object URL (fetched, so the API key header can be sent). */
-  overlayUrl: async (id) => {
-    const blob = await (await request(`/v1/requests/${encodeURIComponent(id)}/overlay.png`)).blob();
+  /**
+   * The overlay PNG as an object URL (fetched, so the API key header can be sent); view
+   * "verdict" (default) or "passes" (the per-pass debug view).
+   */
+  overlayUrl: async (id, view = "verdict") => {
+    const query = view === "verdict" ? "" : `?view=${encodeURIComponent(view)}`;
+    const path = `/v1/requests/${encodeURIComponent(id)}/overlay.png${query}`;
+    const blob = await (await request(path)).blob();
     return URL.createObjectURL(blob);
   },
 };

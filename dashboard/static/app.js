@@ -2,6 +2,7 @@
 // KPIs, sensor health, charts, the gallery and the selected request.
 
 import { api, AuthRequired, hasApiKey, setApiKey } from "./api.js";
+import { createCameraChart } from "./cameras.js";
 import { createGateCharts, createTimeCharts } from "./charts.js";
 import {
   renderDetail, renderGallery, renderHealth, renderKpis, setStatus, showBanner,
@@ -16,14 +17,19 @@ const state = {
   selectedId: null,
   detail: null,
   polls: 0,
-  thumbnails: new Map(), // request id -> object URL of its overlay
+  thumbnails: new Map(), // request id -> object URL of its overlay (verdict view)
+  debugOverlays: new Map(), // request id -> object URL of its per-pass overlay
+  view: "verdict", // the detail's overlay view: "verdict" or "passes"
   timer: null,
 };
 
 const timeCharts = createTimeCharts();
 const gateCharts = createGateCharts();
+const cameraChart = createCameraChart();
 // For tests and for poking around in the browser console.
-window.mmrnetDashboard = { state, charts: { ...timeCharts.charts, ...gateCharts.charts } };
+window.mmrnetDashboard = {
+  state, charts: { ...timeCharts.charts, ...gateCharts.charts, cameras: cameraChart.chart },
+};
 
 function interval() {
   return Number(document.getElementById("interval").value);
@@ -45,17 +51,25 @@ async function loadModel() {
   }
 }
 
+/** The selected request's overlay in the chosen view, each fetched once. */
+async function overlaySrc(id) {
+  const cache = state.view === "verdict" ? state.thumbnails : state.debugOverlays;
+  let src = cache.get(id);
+  if (!src) {
+    src = await api.overlayUrl(id, state.view);
+    cache.set(id, src);
+  }
+  return src;
+}
+
 async function select(id) {
   state.selectedId = id;
   try {
     const detail = await api.request(id);
     if (state.selectedId !== id) return; // another card was clicked meanwhile
     state.detail = detail;
-    let src = state.thumbnails.get(id);
-    if (!src) {
-      src = await api.overlayUrl(id);
-      state.thumbnails.set(id, src);
-    }
+    const src = await overlaySrc(id);
+    if (state.selectedId !== id) return;
     const gates = renderDetail(detail, src);
     if (gates) gateCharts.update(gates);
   } catch (err) {
@@ -69,6 +83,7 @@ function render() {
   renderHealth(state.requests);
   const oldestFirst = [...state.requests].reverse();
   timeCharts.update(oldestFirst, state.model?.thresholds);
+  cameraChart.update(oldestFirst);
   renderGallery(state.requests.slice(0, GALLERY_SIZE), state.selectedId, state.thumbnails, api.overlayUrl, select);
 }
 
@@ -84,6 +99,9 @@ async function poll() {
     document.getElementById("updated").textContent = `updated ${new Date().toLocaleTimeString([], { hour12: false })}`;
     render();
     const ids = new Set(state.requests.map((r) => r.id));
+    for (const [id, url] of state.debugOverlays) {
+      if (!ids.has(id)) { URL.revokeObjectURL(url); state.debugOverlays.delete(id); }
+    }
     if (state.selectedId && !ids.has(state.selectedId)) state.selectedId = null;
     if (!state.selectedId && state.requests.length) await select(state.requests[0].id);
   } catch (err) {
@@ -108,6 +126,17 @@ function schedule() {
 }
 
 document.getElementById("interval").addEventListener("change", () => { schedule(); });
+for (const radio of document.querySelectorAll("input[name=overlay-view]")) {
+  radio.addEventListener("change", async () => {
+    state.view = radio.value;
+    if (!state.selectedId) return;
+    try {
+      document.getElementById("detail-img").src = await overlaySrc(state.selectedId);
+    } catch (err) {
+      showBanner(`overlay: ${err.message}`);
+    }
+  });
+}
 document.getElementById("limit").addEventListener("change", () => { clearTimeout(state.timer); poll(); });
 document.getElementById("keyform").addEventListener("submit", (event) => {
   event.preventDefault();

@@ -1,7 +1,9 @@
 // The dashboard's charts: Chart.js (vendored, global `Chart`) plus the matrix controller of
 // chartjs-chart-matrix for the gate heatmaps. Each chart is built once and fed new data.
 
-import { fmtTime, MODE_COLOR, MODE_LABEL, percentile } from "./format.js";
+import {
+  fmtTime, MODE_COLOR, MODE_LABEL, percentile, UNSAFE_RATE_ALERT, unsafeRate,
+} from "./format.js";
 
 const { Chart } = window;
 Chart.defaults.animation = false; // live data: redraw at once, no tweening
@@ -39,16 +41,21 @@ export function createTimeCharts() {
     },
   });
 
+  // Per request (bars, coloured by mode), the alert's 10-minute rate and its threshold.
   const unsafe = new Chart(document.getElementById("chart-unsafe"), {
     type: "bar",
-    data: { datasets: [{ label: "unsafe / objects", data: [], backgroundColor: [],
-      barThickness: 6 }] },
+    data: { datasets: [
+      { label: "per request", data: [], backgroundColor: [], barThickness: 6, order: 3 },
+      line("10-min rate (the alert's)", "#1d232b", { type: "line", pointRadius: 0, order: 1 }),
+      line(`alert above ${Math.round(UNSAFE_RATE_ALERT * 100)}%`, "#e63232",
+        { type: "line", borderDash: [6, 4], borderWidth: 1.5, pointRadius: 0, order: 2 }),
+    ] },
     options: {
       scales: {
         x: timeAxis,
         y: { min: 0, max: 1, ticks: { callback: (v) => `${Math.round(v * 100)}%` } },
       },
-      plugins: { legend: { display: false } },
+      plugins: { legend: { labels: { boxHeight: 2, filter: (item) => item.datasetIndex > 0 } } },
     },
   });
 
@@ -102,6 +109,9 @@ export function createTimeCharts() {
       const withObjects = requests.filter((r) => r.n_objects > 0);
       unsafe.data.datasets[0].data = withObjects.map((r) => ({ x: r.timestamp, y: r.n_unsafe / r.n_objects }));
       unsafe.data.datasets[0].backgroundColor = withObjects.map((r) => MODE_COLOR[r.mode]);
+      unsafe.data.datasets[1].data = withObjects.map((r) => (
+        { x: r.timestamp, y: unsafeRate(requests, r.timestamp).rate }));
+      unsafe.data.datasets[2].data = span.map((x) => ({ x, y: UNSAFE_RATE_ALERT }));
       unsafe.update("none");
 
       const ms = requests.map((r) => r.latency_ms);

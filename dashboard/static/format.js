@@ -30,8 +30,37 @@ export function fmtTime(seconds) {
 // fused, rgb_only, depth_only); labels: the words of its Condition.label, shortened.
 export const MODE_LABEL = { fused: "fused", rgb_only: "RGB only", depth_only: "depth only" };
 
-// The paper's colour convention, also used by the overlays: fused red, RGB yellow, depth green.
-export const MODE_COLOR = { fused: "#e0393e", rgb_only: "#e5b300", depth_only: "#2e9e4f" };
+// Modes as health: fused (both cameras, the consistency check runs) is the healthy state and
+// reads green; each one-camera mode is degraded and reads in a warning tone, never alarm red.
+export const MODE_COLOR = { fused: "#2e9e4f", rgb_only: "#e5a000", depth_only: "#c8641e" };
+
+// Object verdicts, the same colours as the overlay's verdict view
+// (service/dataplane/overlay_verdict.py, VERDICT_COLOUR).
+export const VERDICT_COLOR = { safe: "#28b450", unsafe: "#e63232", degraded: "#f0a500" };
+
+// The MMRNetUnsafeObjectRateHigh alert (docker/prometheus/alerts.yml): unsafe / objects over
+// 10 minutes above this fires (with at least UNSAFE_ALERT_MIN_OBJECTS objects). The browser
+// test checks these against the rule file.
+export const UNSAFE_RATE_ALERT = 0.3;
+export const UNSAFE_ALERT_WINDOW_S = 600;
+export const UNSAFE_ALERT_MIN_OBJECTS = 20;
+
+/**
+ * unsafe / objects over the alert's window, ending at the newest request (requests: summaries,
+ * any order). Returns {rate, unsafe, objects} (rate null without objects).
+ */
+export function unsafeRate(requests, endTime = null) {
+  const end = endTime ?? Math.max(...requests.map((r) => r.timestamp));
+  let unsafe = 0;
+  let objects = 0;
+  for (const r of requests) {
+    if (r.timestamp <= end && r.timestamp > end - UNSAFE_ALERT_WINDOW_S) {
+      unsafe += r.n_unsafe;
+      objects += r.n_objects;
+    }
+  }
+  return { rate: objects ? unsafe / objects : null, unsafe, objects };
+}
 
 const HEALTH_REASON = {
   missing: "not uploaded",
@@ -58,6 +87,9 @@ export function unsafeText(reason, object, thresholds) {
     case "mc_box_below_threshold":
       return `box MC ${fmtNumber(mc.box)} < ${fmtNumber(thresholds?.mc_box)}: ` +
         "RGB and depth disagree on where this object is";
+    case "risk_above_threshold":
+      return `risk ${fmtNumber(object.risk)} ≥ ${fmtNumber(thresholds?.risk)}: ` +
+        "likely a bad detection";
     case "degraded_mode":
       return "only one camera available: no consistency check (degraded policy: unsafe)";
     case "degraded_low_score":
@@ -66,4 +98,17 @@ export function unsafeText(reason, object, thresholds) {
     default:
       return reason;
   }
+}
+
+const PICK_UNAVAILABLE = {
+  too_little_valid_depth: "too little valid depth under it",
+  no_room_for_gripper: "the suction cup does not fit inside it",
+  no_flat_patch: "no flat patch for the suction cup",
+  no_depth: "no depth image",
+  no_intrinsics: "no camera intrinsics (send intrinsics or set MMRNET_INTRINSICS)",
+};
+
+/** Why an object has no pick point, in words. */
+export function pickText(reason) {
+  return reason ? PICK_UNAVAILABLE[reason] || reason : "";
 }

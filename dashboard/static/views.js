@@ -1,7 +1,8 @@
 // DOM rendering of the dashboard: KPIs, sensor health, gallery, request detail.
 
 import {
-  fmtNumber, fmtPercent, fmtTime, healthText, median, MODE_LABEL, percentile, unsafeText,
+  fmtNumber, fmtPercent, fmtTime, healthText, median, MODE_LABEL, percentile, pickText,
+  UNSAFE_ALERT_MIN_OBJECTS, UNSAFE_RATE_ALERT, unsafeRate, unsafeText,
 } from "./format.js";
 
 const $ = (id) => document.getElementById(id);
@@ -34,10 +35,15 @@ export function renderKpis(requests, windowSize) {
     ? [50, 95, 99].map((p) => fmtNumber(percentile(ms, p), 0)).join(" / ")
     : "–";
 
-  const objects = requests.reduce((s, r) => s + r.n_objects, 0);
-  const unsafe = requests.reduce((s, r) => s + r.n_unsafe, 0);
-  $("kpi-unsafe").textContent = objects ? fmtPercent(unsafe / objects) : "–";
-  $("kpi-unsafe-sub").textContent = `${unsafe} of ${objects} objects`;
+  // The same quantity as the MMRNetUnsafeObjectRateHigh alert, against its threshold.
+  const { rate, unsafe, objects } = n ? unsafeRate(requests) : { rate: null, unsafe: 0, objects: 0 };
+  const alarm = rate !== null && rate > UNSAFE_RATE_ALERT && objects >= UNSAFE_ALERT_MIN_OBJECTS;
+  const near = rate !== null && rate > 0.8 * UNSAFE_RATE_ALERT;
+  $("kpi-unsafe").textContent = rate === null ? "–" : fmtPercent(rate);
+  $("kpi-unsafe").className = `kpi-value level-${alarm ? "error" : near ? "warn" : "ok"}`;
+  $("kpi-unsafe-sub").textContent =
+    `${unsafe} of ${objects} objects · alert above ${fmtPercent(UNSAFE_RATE_ALERT)}` +
+    (alarm ? " (over)" : "");
 
   const fused = requests.filter((r) => r.image_mc);
   $("kpi-mc").textContent = fused.length
@@ -117,10 +123,37 @@ export function renderGallery(requests, selectedId, cache, overlayUrl, onSelect)
   }
 }
 
-/** A table cell with an MC score, highlighted when below the request's threshold. */
-function mcCell(value, threshold) {
+/**
+ * A table cell with an MC score below the request's threshold marked: in alarm red when the
+ * MC thresholds decide pick safety (policy "mc"), only muted-bold under the risk policy.
+ */
+function mcCell(value, threshold, decides = true) {
   const low = value !== null && value !== undefined && threshold !== undefined && value < threshold;
-  return el("td", { class: low ? "low" : "" }, fmtNumber(value));
+  return el("td", { class: low ? (decides ? "low" : "low-info") : "" }, fmtNumber(value));
+}
+
+/** The request's pick order and the calibration its 3D used, in one line. */
+function pickSummary(detail) {
+  const order = detail.pick_order || [];
+  if (detail.geometry_unavailable) {
+    return `no 3D: ${pickText(detail.geometry_unavailable)}; pick order empty`;
+  }
+  const cam = detail.camera;
+  const calib = cam
+    ? `intrinsics from the ${cam.intrinsics_source} (fx ${fmtNumber(cam.intrinsics.fx, 1)}), ` +
+      (cam.camera_to_robot ? `robot frame from the ${cam.camera_to_robot_source}` : "no robot frame")
+    : "";
+  return `pick order: ${order.length ? order.join(" → ") : "nothing safe to pick"} · ${calib}`;
+}
+
+/** The pick point cell: camera-frame point and the tilt of its normal from the view axis. */
+function pickCell(o, detail) {
+  const g = o.geometry;
+  if (!g) return detail.geometry_unavailable ? "–" : "";
+  if (!g.pick) return el("span", { class: "muted" }, pickText(g.pick_unavailable));
+  const [x, y, z] = g.pick.point_m;
+  const tilt = Math.acos(Math.min(1, Math.abs(g.pick.normal[2]))) * 180 / Math.PI;
+  return `${fmtNumber(x, 3)}, ${fmtNumber(y, 3)}, ${fmtNumber(z, 3)} · ${tilt.toFixed(0)}°`;
 }
 
 /** The selected request: overlay, meta, objects table. Returns its gate weights (or null). */
@@ -143,29 +176,45 @@ export function renderDetail(detail, overlaySrc) {
     el("div", {}, `image MC: ${imageMc}`),
     el("div", {}, `health: ${health.join("; ")}`),
     el("div", {}, `model ${detail.model.name} ${detail.model.version} (${detail.model.variant}); ` +
-      `thresholds score ${detail.thresholds.score}, MC mask ${detail.thresholds.mc_mask}, ` +
+      `safety policy ${detail.thresholds.safety_policy}` +
+      (detail.thresholds.risk !== null && detail.thresholds.risk !== undefined
+        ? ` (unsafe at risk ≥ ${fmtNumber(detail.thresholds.risk)})` : "") +
+      `; thresholds score ${detail.thresholds.score}, MC mask ${detail.thresholds.mc_mask}, ` +
       `MC box ${detail.thresholds.mc_box}, degraded policy ${detail.thresholds.degraded_policy}`),
+    el("div", { "data-testid": "detail-pick" }, pickSummary(detail)),
     el("div", {}, `timings (ms): ${timings}`));
 
   const body = $("objects-body");
   body.replaceChildren();
   const tb = detail.thresholds?.mc_box;
   const tm = detail.thresholds?.mc_mask;
+  const byMc = detail.thresholds?.safety_policy !== "risk";
+  const order = detail.pick_order || [];
   for (const o of detail.objects) {
     const mc = o.mc || {};
     const why = o.reasons.length
       ? el("ul", {}, ...o.reasons.map((r) => el("li", {}, unsafeText(r, o, detail.thresholds))))
       : "";
-    body.append(el("tr", { class: o.pick_safe ? "" : "row-unsafe", "data-testid": "object-row" },
-      el("td", {}, `${o.id}`), el("td", {}, fmtNumber(o.score)),
-      mcCell(mc.box, tb), mcCell(mc.box_per_modality?.rgb, tb),
-      mcCell(mc.box_per_modality?.depth, tb),
-      mcCell(mc.mask, tm), mcCell(mc.mask_per_modality?.rgb, tm),
-      mcCell(mc.mask_per_modality?.depth, tm),
-      el("td", {}, o.pick_safe ? "safe" : "UNSAFE"), el("td", { class: "why" }, why)));
+    const rank = order.indexOf(o.id);
+    const verdict = o.verdict || (o.pick_safe ? "safe" : "unsafe");
+    const row = el("tr", {
+      class: `${o.pick_safe ? "" : "row-unsafe"} row-${verdict}`,
+      "data-testid": "object-row", dataset: { verdict, id: `${o.id}` },
+    },
+    el("td", {}, `${o.id}`), el("td", {}, fmtNumber(o.score)), el("td", {}, fmtNumber(o.risk)),
+    mcCell(mc.box, tb, byMc), mcCell(mc.box_per_modality?.rgb, tb, byMc),
+    mcCell(mc.box_per_modality?.depth, tb, byMc),
+    mcCell(mc.mask, tm, byMc), mcCell(mc.mask_per_modality?.rgb, tm, byMc),
+    mcCell(mc.mask_per_modality?.depth, tm, byMc),
+    el("td", {}, el("span", { class: `verdict verdict-${verdict}` }, verdict)),
+    el("td", { class: "why" }, why),
+    el("td", { "data-testid": "pick-rank" }, rank >= 0 ? el("span", { class: "rank" }, `${rank + 1}`) : ""),
+    el("td", { class: "pick-point" }, pickCell(o, detail)),
+    el("td", {}, o.geometry ? fmtPercent(o.geometry.valid_depth_fraction) : "–"));
+    body.append(row);
   }
   if (detail.objects.length === 0) {
-    body.append(el("tr", {}, el("td", { colspan: "10", class: "muted" }, "no object detected")));
+    body.append(el("tr", {}, el("td", { colspan: "14", class: "muted" }, "no object detected")));
   }
   const hasGates = Array.isArray(detail.gate_weights) && detail.gate_weights.length === 2;
   $("gates").hidden = !hasGates;

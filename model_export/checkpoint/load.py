@@ -7,6 +7,7 @@ from typing import Any
 
 from model_export.checkpoint.meta import TEST_TIME_FIELDS, metadata, read_checkpoint
 from model_export.model import MMRNet, ModelConfig, build_model
+from model_export.weights import FORMAT as WEIGHTS_FORMAT
 
 
 def load_checkpoint(
@@ -14,10 +15,16 @@ def load_checkpoint(
 ) -> tuple[MMRNet, dict[str, Any]]:
     """A trained model (eval mode, CPU; its EMA weights if it has them) and its metadata.
 
-    ``test_time`` overrides inference-only settings (``TEST_TIME_FIELDS``), e.g. fewer
-    proposals for a faster exported model.
+    ``path`` may also be a committed weights file (``models/*.weights.pt``), whose metadata
+    holds the schedule's segments. ``test_time`` overrides inference-only settings
+    (``TEST_TIME_FIELDS``), e.g. fewer proposals for a faster exported model.
     """
     state = read_checkpoint(path)
+    if state.get("format") == WEIGHTS_FORMAT:
+        weights = {
+            k: v.float() if v.is_floating_point() else v for k, v in state["state_dict"].items()
+        }
+        state = {"model": weights, "config": state["config"], **state["metadata"]}
     overrides = {k: v for k, v in (test_time or {}).items() if v is not None}
     unknown = set(overrides) - set(TEST_TIME_FIELDS)
     if unknown:

@@ -46,7 +46,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="share of bad detections the operating point must flag on the fit split",
     )
     parser.add_argument("--limit", type=int, help="use only the first N scenes of each split")
-    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--seed", type=int, default=0, help="seed of the trees and the folds")
 
 
 def measure(model: RiskModel, evidence: Evidence, mc_threshold: float) -> dict[str, Any]:
@@ -140,8 +140,10 @@ def run(args: argparse.Namespace) -> int:
             f"{s['at_operating_point']['good_flagged']:.0%} of good; ECE {s['ece']:.3f}"
         )
     if args.card:
+        from model_export.card import write_card
+
         card = json.loads(args.card.read_text())
         card["pick_risk"] = summary
-        args.card.write_text(json.dumps(card, indent=2) + "\n")
-        print(f"recorded in {args.card}")
+        write_card(card, args.card)
+        print(f"recorded in {args.card} and its Markdown")
     return 0

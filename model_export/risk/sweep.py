@@ -176,17 +176,17 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--data", required=True, type=Path, help="a split (mmrnet sim layout)")
     parser.add_argument("--out", required=True, type=Path, help="OUT.json, OUT.md, OUT.png")
     parser.add_argument("--limit", type=int, default=60, help="scenes to use")
-    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--seed", type=int, default=0, help="seed of the faults' random draws")
 
 
 def run(args: argparse.Namespace) -> int:
     from model_export.risk.report import render_sweep
-    from service.inference.risk import load_risk_model
+    from service.inference.provenance import file_sha256, load_risk_model
     from service.inference.session import OnnxModel
 
     settings = Settings(model_path=args.onnx)
     model = OnnxModel(args.onnx, settings.intra_op_threads, settings.inter_op_threads)
-    risk = load_risk_model(settings)
+    risk = load_risk_model(settings, file_sha256(args.onnx))
     result = sweep(model, risk, args.data, settings, args.limit, args.seed)
     result["command"] = args.command_line
     args.out.parent.mkdir(parents=True, exist_ok=True)

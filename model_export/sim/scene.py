@@ -34,9 +34,13 @@ from model_export.sim.sensor import (
     linearize_depth,
     sensor_depth,
 )
+from service.perception.geometry import GeometryParams, fit_plane, toward_camera
 
 NEAR_M, FAR_M = 0.05, 3.0
 MIN_VISIBLE_PX = 50  # objects with fewer visible pixels are not annotated
+# The ground-truth normal is the plane of the visible surface within this radius: the disc of
+# the service's default suction cup, so both normals describe the same patch size.
+GT_NORMAL_RADIUS_M = GeometryParams().cup_radius_m
 TIMESTEP_S = 1.0 / 120.0
 MAX_SETTLE_STEPS = 240  # 2 s of simulated time at most
 SETTLE_CHECK_EVERY = 15
@@ -60,7 +64,7 @@ class SceneResult:
     depth_mm: np.ndarray  # uint16[H, W], 0 = invalid
     intrinsics: dict[str, float]
     camera_to_world: list[list[float]]  # 4x4, OpenCV camera axes (x right, y down, z forward)
-    objects: list[dict[str, Any]]  # mask, material, kind, object_id, pose, visible centroid
+    objects: list[dict[str, Any]]  # mask, material, kind, object_id, pose, visible centroid/normal
     timings: dict[str, float] = field(default_factory=dict)
 
 
@@ -390,6 +394,7 @@ class SceneSimulator:
                     # centroid of the visible surface (exact depth, camera frame, metres).
                     "pose": {"position": list(position), "orientation_xyzw": list(orientation)},
                     "visible_centroid_m": points[mask].mean(axis=0).tolist(),
+                    "visible_normal": visible_normal(points[mask]),
                 }
             )
         behind_rgb = behind_depth = None
@@ -436,6 +441,21 @@ def backproject(depth_m: np.ndarray, intr: dict[str, float]) -> np.ndarray:
     x = (u - intr["cx"]) * z / intr["fx"]
     y = (v - intr["cy"]) * z / intr["fy"]
     return np.stack([x, y, z], axis=-1)
+
+
+def visible_normal(surface: np.ndarray) -> list[float] | None:
+    """The ground-truth surface normal at the visible centroid: the plane through the visible
+    points (exact depth, camera frame) within ``GT_NORMAL_RADIUS_M`` of the visible point
+    nearest the centroid, oriented toward the camera. Uses no randomness (the scene's draws
+    and images are unchanged by it). None when fewer than 3 points lie there."""
+    pts = surface.astype(np.float64)
+    centroid = pts.mean(axis=0)
+    anchor = pts[int(np.argmin(((pts - centroid) ** 2).sum(axis=1)))]
+    near = pts[((pts - anchor) ** 2).sum(axis=1) <= GT_NORMAL_RADIUS_M**2]
+    if len(near) < 3:
+        return None
+    normal, _, _ = fit_plane(near)
+    return toward_camera(normal, anchor).tolist()
 
 
 def camera_to_world(view: list[float]) -> list[list[float]]:

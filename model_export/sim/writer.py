@@ -85,6 +85,11 @@ def encode_objects(objects: list[dict[str, Any]]) -> list[dict[str, Any]]:
                 "kind": obj["kind"],
                 "pose": {k: [round(float(x), 6) for x in v] for k, v in obj["pose"].items()},
                 "visible_centroid_m": [round(float(x), 6) for x in obj["visible_centroid_m"]],
+                "visible_normal": (
+                    [round(float(x), 6) for x in obj["visible_normal"]]
+                    if obj.get("visible_normal") is not None
+                    else None
+                ),
             }
         )
     return anns

@@ -17,6 +17,7 @@ from starlette.exceptions import HTTPException as StarletteHTTPException
 from starlette.requests import ClientDisconnect
 
 from service.dataplane.errors import (
+    CalibrationError,
     CorruptInputError,
     DataplaneError,
     InputError,
@@ -136,6 +137,7 @@ HTTP_STATUS: dict[type[Exception], int] = {
     InputTooLargeError: 413,
     UnsupportedFormatError: 415,
     UnusableInputError: 422,  # NoUsableModalityError too
+    CalibrationError: 422,  # invalid_intrinsics, invalid_camera_to_robot: names the field
 }
 
 

@@ -17,6 +17,7 @@ from service.api.errors import (
 )
 from service.api.uploads import BodyReader
 from service.contract import MODALITIES, Modality
+from service.dataplane.geometry import camera_to_robot_field, intrinsics_field
 from service.dataplane.result import SegmentParams
 from service.settings import Settings
 
@@ -27,9 +28,11 @@ VALUE_FIELDS = (
     "mc_box_threshold",
     "depth_scale",
     "include_unimodal",
+    "intrinsics",
+    "camera_to_robot",
 )
 _TRUE, _FALSE = {"1", "true", "yes", "on"}, {"0", "false", "no", "off", ""}
-VALUE_MAX_BYTES = 1024  # a number or a flag; anything longer is not one of our fields
+VALUE_MAX_BYTES = 1024  # a number, a flag or a 4x4 matrix; anything longer is not our field
 
 
 @dataclass(frozen=True)
@@ -150,5 +153,10 @@ async def parse_segment_form(
             else None
         ),
         include_unimodal=flag in _TRUE,
+        # Calibration (docs/api.md, "3D per object"); an empty field means "not sent".
+        intrinsics=intrinsics_field(text["intrinsics"]) if text["intrinsics"] else None,
+        camera_to_robot=(
+            camera_to_robot_field(text["camera_to_robot"]) if text["camera_to_robot"] else None
+        ),
     )
     return SegmentForm(files[Modality.RGB], files[Modality.DEPTH], params)

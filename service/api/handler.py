@@ -7,7 +7,7 @@ import logging
 import time
 from collections.abc import Callable
 from functools import partial
-from typing import TypeVar
+from typing import Any, TypeVar
 
 from fastapi import Request
 
@@ -15,6 +15,7 @@ from service.api import memory
 from service.api.errors import ClientGoneError, OverloadedError
 from service.api.forms import parse_segment_form
 from service.api.overlays import key_of
+from service.api.schemas import SegmentResponse
 from service.api.state import AppState
 from service.api.uploads import BodyReader
 from service.dataplane.errors import NoUsableModalityError
@@ -46,6 +47,12 @@ def _job(
     payload = render(result)
     result.timings["encode"] = time.perf_counter() - t0
     return result, payload
+
+
+def _response_json(result: SegmentResult, elapsed: float) -> dict[str, Any]:
+    """The JSON body of ``POST /v1/segment`` for ``result``, as the capture stores it (built
+    in the capture's writer thread, also for overlay requests)."""
+    return SegmentResponse.from_result(result, elapsed).model_dump(mode="json")
 
 
 async def _disconnected(request: Request) -> None:
@@ -121,6 +128,9 @@ async def handle_segment(
         entry = WindowEntry(result, endpoint, time.time(), elapsed)
         state.window.add(entry)
         stored = True
+        if state.capture is not None:  # decides and queues; the writer thread does the rest
+            response = partial(_response_json, result, elapsed)
+            state.capture.offer(result, form.rgb, form.depth, response, entry.timestamp)
         if isinstance(payload, bytes):  # the overlay PNG: GET .../overlay.png needs no render
             state.overlays.put(key_of(entry), payload)
         return result, payload, elapsed

@@ -22,14 +22,16 @@ from service.api import memory
 from service.api.deps import require_api_key
 from service.api.errors import install_error_handlers
 from service.api.limiter import Limiter
-from service.api.metrics import Metrics
+from service.api.metrics import CaptureMetrics, Metrics
 from service.api.overlays import OverlayCache
 from service.api.protocol import ConnectionLimitMiddleware
 from service.api.routes import dashboard, docs, health, metrics, model, requests, segment
 from service.api.state import AppState
 from service.api.uploads import UploadBudget
+from service.dataplane.capture import Capture, CaptureConfig
+from service.dataplane.capture_store import CaptureDirError
 from service.dataplane.window import RequestWindow
-from service.inference.risk import load_risk_model
+from service.inference.provenance import file_sha256, load_card, load_risk_model
 from service.inference.session import ModelLoadError, OnnxModel
 from service.settings import Settings, get_settings
 
@@ -64,6 +66,22 @@ def load_model(settings: Settings) -> OnnxModel:
     return m
 
 
+def start_capture(state: AppState) -> Capture | None:
+    """The request capture when ``MMRNET_CAPTURE_DIR`` is set and usable, else None. A
+    directory it cannot use is logged and capture stays off: it is evidence for later, never
+    a reason to refuse traffic."""
+    config = CaptureConfig.from_settings(state.settings)
+    if config is None:
+        return None
+    capture = Capture(config, CaptureMetrics(state.metrics))
+    try:
+        capture.start()
+    except (CaptureDirError, OSError) as exc:
+        log.error("CAPTURE OFF: %s cannot be used: %s", config.root, exc)
+        return None
+    return capture
+
+
 @asynccontextmanager
 async def lifespan(app: FastAPI) -> AsyncIterator[None]:
     state: AppState = app.state.mmrnet
@@ -71,17 +89,22 @@ async def lifespan(app: FastAPI) -> AsyncIterator[None]:
     cv2.setNumThreads(state.settings.opencv_threads)
     try:
         state.model = await asyncio.to_thread(load_model, state.settings)
-        state.risk = await asyncio.to_thread(load_risk_model, state.settings)
+        sha = await asyncio.to_thread(file_sha256, state.settings.model_path)
+        state.card = load_card(state.settings.model_path, sha)
+        state.risk = await asyncio.to_thread(load_risk_model, state.settings, sha)
         info = state.model.info
         state.metrics.model_info.labels(info.name, info.version, info.variant).set(1)
         state.ready = True
     except ModelLoadError as exc:
         state.load_error = str(exc)
         log.error("MODEL NOT LOADED, service will never be ready: %s", exc)
+    state.capture = await asyncio.to_thread(start_capture, state)
     try:
         yield
     finally:
         state.ready = False
+        if state.capture is not None:  # after uvicorn's drain: writes what is queued
+            await asyncio.to_thread(state.capture.stop, state.settings.shutdown_grace_s)
         # uvicorn has already drained in-flight requests; this joins the inference threads.
         await asyncio.to_thread(state.limiter.shutdown)
         cv2.setNumThreads(opencv_threads)

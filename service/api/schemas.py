@@ -7,11 +7,13 @@ from collections.abc import Mapping
 from datetime import UTC, datetime
 from typing import Any, Self
 
+import numpy as np
 from pydantic import BaseModel
 
+from service.api.geometry_schemas import Camera, ObjectGeometry
 from service.contract import Condition, Modality
 from service.dataplane import postprocess
-from service.dataplane.result import ObjectResult, SegmentParams, SegmentResult
+from service.dataplane.result import ObjectResult, SegmentParams, SegmentResult, Verdict
 from service.dataplane.safety import DegradedPolicy, PickPolicy, SafetyPolicy
 from service.dataplane.window import WindowEntry
 from service.inference.session import ModelInfo
@@ -107,9 +109,11 @@ class SegmentObject(BaseModel):
     risk: float | None  # calibrated P(bad detection); null outside fused mode or with policy mc
     pick_safe: bool
     reasons: list[str]
+    verdict: Verdict  # safe | unsafe (multimodal check) | degraded (one camera: its policy)
+    geometry: ObjectGeometry | None  # null without depth or intrinsics
 
     @classmethod
-    def of(cls, o: ObjectResult) -> Self:
+    def of(cls, o: ObjectResult, to_robot: np.ndarray | None = None) -> Self:
         return cls(
             id=o.id,
             score=o.score,
@@ -120,6 +124,8 @@ class SegmentObject(BaseModel):
             risk=o.risk,
             pick_safe=o.pick_safe,
             reasons=o.reasons,
+            verdict=o.verdict,
+            geometry=ObjectGeometry.of(o.geometry, to_robot),
         )
 
 
@@ -190,9 +196,12 @@ class SegmentResponse(BaseModel):
     mode: Condition
     health: dict[Modality, ModalityHealth]
     thresholds: Thresholds
+    camera: Camera | None  # the calibration the 3D used; null: none given or configured
+    geometry_unavailable: str | None  # no_depth | no_intrinsics: why no object has 3D
     image_mc: ImageMC | None
     n_objects: int
     n_unsafe: int
+    pick_order: list[int]  # ids of pick-safe objects with a pick point, first pick first
     objects: list[SegmentObject]
     unimodal: dict[Modality, list[Detection]] | None = None  # with include_unimodal=true
     timings_ms: dict[str, float]
@@ -211,10 +220,13 @@ class SegmentResponse(BaseModel):
             mode=r.mode,
             health=ModalityHealth.of(r.health),
             thresholds=Thresholds(**pick.model_dump(), depth_scale=p.depth_scale),
+            camera=Camera.of(r.calibration),
+            geometry_unavailable=r.geometry_unavailable,
             image_mc=ImageMC.of(r.mc),
             n_objects=len(r.objects),
             n_unsafe=r.n_unsafe,
-            objects=[SegmentObject.of(o) for o in r.objects],
+            pick_order=r.pick_order,
+            objects=[SegmentObject.of(o, _to_robot(r)) for o in r.objects],
             unimodal=(
                 {m: Detection.all_of(d) for m, d in r.unimodal.items()}
                 if p.include_unimodal
@@ -222,6 +234,10 @@ class SegmentResponse(BaseModel):
             ),
             timings_ms=timings_ms(r.timings, total_s) if total_s is not None else {},
         )
+
+
+def _to_robot(r: SegmentResult) -> np.ndarray | None:
+    return r.calibration.camera_to_robot if r.calibration is not None else None
 
 
 class ModelResponse(BaseModel):
@@ -236,10 +252,20 @@ class ModelResponse(BaseModel):
     outputs: dict[str, list[int | str | None]]
     thresholds: Thresholds
     ready: bool
+    # From the model card (checked against the file at start-up): mask AP per split and
+    # condition, and what the pick risk's operating point flags; null without a card.
+    card: dict[str, Any] | None = None
 
     @classmethod
-    def of(cls, info: ModelInfo, s: Settings, ready: bool, risk: RiskModel | None) -> Self:
-        """What is loaded and the default thresholds in force."""
+    def of(
+        cls,
+        info: ModelInfo,
+        s: Settings,
+        ready: bool,
+        risk: RiskModel | None,
+        card: dict[str, Any] | None = None,
+    ) -> Self:
+        """What is loaded, the default thresholds in force and the card's figures."""
         return cls(
             name=info.name,
             version=info.version,
@@ -260,6 +286,7 @@ class ModelResponse(BaseModel):
                 depth_scale=None,
             ),
             ready=ready,
+            card=card,
         )
 
 
@@ -273,7 +300,9 @@ class RequestSummary(BaseModel):
     endpoint: str
     mode: Condition
     image: ImageSize
-    image_mc: ImageMCSummary | None
+    # With S_m per modality (added fields): the dashboard's per-camera trend needs them for
+    # every request, not only the one opened.
+    image_mc: ImageMC | None
     n_objects: int
     n_unsafe: int
     health: dict[Modality, HealthSummary]
@@ -283,7 +312,6 @@ class RequestSummary(BaseModel):
     def fields_of(cls, e: WindowEntry) -> dict[str, Any]:
         """The summary fields of ``e`` (shared with the detail view)."""
         r = e.result
-        image_mc = ImageMC.of(r.mc)
         return {
             "id": r.request_id,
             "time": datetime.fromtimestamp(e.timestamp, UTC)
@@ -293,9 +321,7 @@ class RequestSummary(BaseModel):
             "endpoint": e.endpoint,
             "mode": r.mode,
             "image": ImageSize(width=r.width, height=r.height),
-            "image_mc": (
-                ImageMCSummary(box=image_mc.box, mask=image_mc.mask) if image_mc else None
-            ),
+            "image_mc": ImageMC.of(r.mc),
             "n_objects": len(r.objects),
             "n_unsafe": r.n_unsafe,
             "health": {
@@ -324,6 +350,8 @@ class RequestObject(BaseModel):
     risk: float | None
     pick_safe: bool
     reasons: list[str]
+    verdict: Verdict
+    geometry: ObjectGeometry | None
 
 
 class RequestDetail(RequestSummary):
@@ -332,6 +360,9 @@ class RequestDetail(RequestSummary):
     model: ModelRef
     thresholds: PickThresholds
     timings_ms: dict[str, float]
+    camera: Camera | None
+    geometry_unavailable: str | None
+    pick_order: list[int]
     objects: list[RequestObject]  # masks are not repeated: see the overlay
     gate_weights: list[list[list[float]]] | None  # [2][h][w], 3 decimals
 
@@ -347,6 +378,9 @@ class RequestDetail(RequestSummary):
             model=ModelRef.of(r.model),
             thresholds=PickThresholds.of(r.params, r.policy),
             timings_ms=timings_ms(r.timings, e.latency_s),
+            camera=Camera.of(r.calibration),
+            geometry_unavailable=r.geometry_unavailable,
+            pick_order=r.pick_order,
             objects=[
                 RequestObject(
                     id=o.id,
@@ -357,6 +391,8 @@ class RequestDetail(RequestSummary):
                     risk=o.risk,
                     pick_safe=o.pick_safe,
                     reasons=o.reasons,
+                    verdict=o.verdict,
+                    geometry=ObjectGeometry.of(o.geometry, _to_robot(r)),
                 )
                 for o in r.objects
             ],

@@ -3,11 +3,13 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Any
 
 from service.api.limiter import Limiter
 from service.api.metrics import Metrics
 from service.api.overlays import OverlayCache
 from service.api.uploads import UploadBudget
+from service.dataplane.capture import Capture
 from service.dataplane.model import SegmentationModel
 from service.dataplane.window import RequestWindow
 from service.perception.risk import RiskModel
@@ -24,5 +26,7 @@ class AppState:
     overlays: OverlayCache  # rendered overlay PNGs of the window
     model: SegmentationModel | None = None
     risk: RiskModel | None = None  # the pick-risk model fitted with ``model``
+    card: dict[str, Any] | None = None  # the model card beside ``model``, checked against it
     ready: bool = False  # loaded and warmed
     load_error: str | None = None
+    capture: Capture | None = None  # MMRNET_CAPTURE_DIR: started by the lifespan when set

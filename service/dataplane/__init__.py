@@ -12,8 +12,10 @@ response from the :class:`~service.dataplane.result.SegmentResult`.
   (``consistency``)
 - ``rle``: masks pasted crop-wise straight to COCO RLE
 - ``safety``: pick-safety reasons
+- ``geometry``: the 3D step (calibration, centroid, extent, pick point per object; pick order)
 - ``segment``: the steps in order (``run_segment``)
 - ``result``: the request's params and result
-- ``overlay``: the PNG overlay; ``window``: the last N results, for the dashboard
+- ``overlay``: the PNG overlay (``overlay_verdict``: its operator view); ``window``: the last N
+  results, for the dashboard
 - ``timing``: wall time per stage; ``errors``: the dataplane's errors
 """

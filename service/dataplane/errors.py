@@ -67,3 +67,16 @@ class NoUsableModalityError(UnusableInputError):
         )
         super().__init__(f"no usable modality: {reasons}")
         self.health = dict(health)
+
+
+class CalibrationError(UnusableInputError):
+    """The camera intrinsics or the camera-to-robot transform cannot be used: malformed,
+    impossible (a non-rigid transform, a principal point outside the image), or calibrated at
+    another aspect ratio. ``field`` names the form field or setting at fault; ``code`` is
+    ``invalid_<field>``."""
+
+    code = "invalid_calibration"
+
+    def __init__(self, field: str, problem: str) -> None:
+        super().__init__(f"{field}: {problem}", code=f"invalid_{field}")
+        self.field = field

@@ -81,6 +81,8 @@ class ModalityInput:
     at_model_size: np.ndarray | None = None  # the decoded image resized to the model input
     model_input: np.ndarray | None = None  # None when missing or failed
     timer: StageTimer = field(default_factory=StageTimer)
+    # Depth only: the decoded map registered to the upload size (metres), for the 3D stage.
+    registered: np.ndarray | None = None
 
 
 def rgb_input(
@@ -141,4 +143,4 @@ def depth_input(
             except DepthUnusableError as exc:
                 health = depth_refused(str(exc))
     size = (depth.shape[1], depth.shape[0])
-    return ModalityInput(health, size, small, model_input, t)
+    return ModalityInput(health, size, small, model_input, t, depth)

@@ -1,5 +1,11 @@
-"""Overlay rendering: fused contours red, RGB-only yellow, depth-only green (the paper's figure
-convention); unsafe objects get a translucent red fill and an ``X`` label."""
+"""Overlay rendering, two views of one result.
+
+``verdict`` (the default, what a cell operator looks at): every object filled translucent in
+the colour of its verdict (safe green, unsafe red, degraded amber), the pick order numbered at
+each pick point with the suction cup's footprint and the surface normal drawn, and a legend
+with the reason each object is not picked. ``passes`` (the debug view): fused contours red,
+RGB-only yellow, depth-only green (the paper's figure convention), unsafe objects filled red.
+"""
 
 from __future__ import annotations
 
@@ -15,6 +21,7 @@ from service.perception.consistency import RLE
 from service.perception.masks import rle_for_pycocotools
 
 RED, YELLOW, GREEN, WHITE = (255, 0, 0), (255, 255, 0), (0, 255, 0), (255, 255, 255)
+VIEWS = ("verdict", "passes")
 
 
 def depth_background(depth_m: np.ndarray) -> np.ndarray:
@@ -143,8 +150,17 @@ def render_overlay(
     return png.tobytes()
 
 
-def render_result(result: SegmentResult, max_side: int | None = None) -> bytes:
-    """The overlay of a ``SegmentResult``, its longer side at most ``max_side``."""
+def render_result(
+    result: SegmentResult, max_side: int | None = None, view: str = "verdict"
+) -> bytes:
+    """The overlay of a ``SegmentResult`` in ``view`` (``VIEWS``), its longer side at most
+    ``max_side``."""
+    if view == "verdict":
+        from service.dataplane.overlay_verdict import render_verdicts  # it uses this module
+
+        return render_verdicts(result, max_side)
+    if view != "passes":
+        raise ValueError(f"unknown overlay view {view!r}; one of {VIEWS}")
     uni = result.unimodal
     return render_overlay(
         result.background,

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import Literal
 
 import numpy as np
 
@@ -10,7 +11,9 @@ from service.contract import Condition, Modality
 from service.dataplane.postprocess import Detections, ObjectMC
 from service.dataplane.safety import PickPolicy
 from service.inference.session import ModelInfo
+from service.perception.calibration import Intrinsics
 from service.perception.consistency import RLE, MCScores
+from service.perception.geometry import ObjectGeometry
 from service.perception.sensor_health import Health
 
 
@@ -23,6 +26,25 @@ class SegmentParams:
     mc_box_threshold: float
     depth_scale: float | None
     include_unimodal: bool
+    # The request's own calibration (form fields), already parsed; None: the settings'.
+    intrinsics: Intrinsics | None = None
+    camera_to_robot: tuple[tuple[float, ...], ...] | None = None  # 4x4 rows, rigid
+
+
+# How an object is drawn and listed: pick-safe, unsafe by the multimodal check, or judged by
+# the degraded-mode policy alone (one camera, no consistency check).
+Verdict = Literal["safe", "unsafe", "degraded"]
+
+
+@dataclass(frozen=True)
+class Calibration:
+    """What a request's 3D was computed with: intrinsics at the upload size, and where they
+    came from; the camera-to-robot transform when there is one."""
+
+    intrinsics: Intrinsics
+    intrinsics_source: Literal["request", "settings"]
+    camera_to_robot: np.ndarray | None  # [4, 4]
+    camera_to_robot_source: Literal["request", "settings"] | None
 
 
 @dataclass
@@ -38,6 +60,15 @@ class ObjectResult:
     risk: float | None  # calibrated P(bad detection); None outside fused mode or without a model
     pick_safe: bool
     reasons: list[str]
+    # 3D from the registered depth (fused and depth_only modes, with intrinsics); else None.
+    geometry: ObjectGeometry | None = None
+
+    @property
+    def verdict(self) -> Verdict:
+        if self.pick_safe:
+            return "safe"
+        degraded = all(r.startswith("degraded_") for r in self.reasons)
+        return "degraded" if degraded else "unsafe"
 
 
 @dataclass
@@ -57,6 +88,10 @@ class SegmentResult:
     gate_weights: np.ndarray | None
     background: np.ndarray  # uint8 [h, w, 3] RGB at model size, for the overlay
     timings: dict[str, float] = field(default_factory=dict)  # seconds per stage
+    calibration: Calibration | None = None  # None: no intrinsics anywhere
+    # Why no object has 3D ("no_depth", "no_intrinsics"); None when the 3D stage ran.
+    geometry_unavailable: str | None = None
+    pick_order: list[int] = field(default_factory=list)  # object ids, first pick first
 
     @property
     def n_unsafe(self) -> int:

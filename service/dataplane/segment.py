@@ -3,7 +3,8 @@
 Runs in the inference thread pool: decode, sensor health and preprocessing per modality (side
 by side), the condition from health, one model call for every pass, the passes mapped to the
 upload size (masks pasted once, directly at the upload resolution, and RLE-encoded), MC in fused
-mode, and each object's pick-safety verdict.
+mode, each object's pick-safety verdict, and the 3D stage (``geometry``): per object centroid,
+extent and suction pick point from the registered depth, and the pick order.
 """
 
 from __future__ import annotations
@@ -12,6 +13,15 @@ from service.contract import MODALITIES, Condition, Modality, unimodal
 from service.dataplane.conditions import decide_condition
 from service.dataplane.decode import rgb_size
 from service.dataplane.errors import UnusableInputError
+from service.dataplane.geometry import (
+    NO_DEPTH,
+    NO_INTRINSICS,
+    geometry_params,
+    mask_crops,
+    object_geometries,
+    pick_order,
+    resolve_calibration,
+)
 from service.dataplane.inputs import depth_input, rgb_input, side_by_side
 from service.dataplane.model import SegmentationModel
 from service.dataplane.overlay import depth_background
@@ -74,6 +84,8 @@ def run_segment(
     assert size is not None  # at least one part was uploaded and decoded
     width, height = size
     health = {Modality.RGB: rgb.health, Modality.DEPTH: depth.health}
+    with t("geometry"):  # bad calibration is refused before the model runs
+        calibration = resolve_calibration(params, settings, width, height)
     with t("preprocess"):
         if rgb.at_model_size is not None:
             background = rgb.at_model_size
@@ -141,6 +153,23 @@ def run_segment(
                 )
             )
 
+    with t("geometry"):
+        unavailable = None
+        if not condition.presence[1] or depth.registered is None:
+            unavailable = NO_DEPTH
+        elif calibration is None:
+            unavailable = NO_INTRINSICS
+        else:
+            crops = mask_crops(out.passes[Condition.FUSED], thr, scale, width, height)
+            gp = geometry_params(settings, width, height)
+            for o, g in zip(
+                objects,
+                object_geometries(crops, depth.registered, calibration, gp),
+                strict=True,
+            ):
+                o.geometry = g
+        order = pick_order(objects, settings.pick_risk_band)
+
     return SegmentResult(
         request_id=request_id,
         model=info,
@@ -157,4 +186,7 @@ def run_segment(
         gate_weights=out.gate_weights,
         background=background,
         timings=t.times,
+        calibration=calibration,
+        geometry_unavailable=unavailable,
+        pick_order=order,
     )

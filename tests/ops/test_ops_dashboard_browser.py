@@ -1,10 +1,14 @@
 """The reliability dashboard in a real headless Chromium (Debian's, driven by Playwright)
 against the real running service: no console errors, a posted request appears in the gallery,
-the charts update, its detail and gate heatmaps render; screenshot in test-artifacts/. With an
-API key, the key form lets a browser in."""
+the charts update, its detail and gate heatmaps render; objects read by verdict with the pick
+order, a healthy fused mode reads green (not alarm red), the unsafe rate is shown against the
+threshold of its Prometheus alert, and the per-pass debug view switches; screenshots in
+test-artifacts/ (dashboard.png, dashboard-detail.png, dashboard-debug-view.png). With an API
+key, the key form lets a browser in."""
 
 from __future__ import annotations
 
+import re
 import shutil
 import sys
 import uuid
@@ -14,6 +18,7 @@ from typing import Any
 
 import httpx
 import pytest
+import yaml
 from ops_live import (
     LiveService,
     Sample,
@@ -58,6 +63,26 @@ def browser() -> Iterator[Any]:
             browser.close()
 
 
+# The sample scene's camera (tests/data/sample/annotations.json): the 3D per object needs it.
+SAMPLE_INTRINSICS = '{"fx": 286.02055158979795, "fy": 286.02055158979795, "cx": 159.5, "cy": 119.5}'
+
+
+def unsafe_alert() -> tuple[float, int, int]:
+    """(threshold, minimum objects, window seconds) of MMRNetUnsafeObjectRateHigh."""
+    rules = yaml.safe_load((REPO / "docker" / "prometheus" / "alerts.yml").read_text())
+    rule = next(
+        r
+        for g in rules["groups"]
+        for r in g["rules"]
+        if r.get("alert") == "MMRNetUnsafeObjectRateHigh"
+    )
+    expr = " ".join(rule["expr"].split())
+    threshold = float(re.search(r"\)\s*>\s*([0-9.]+)\s+and", expr).group(1))
+    minimum = int(re.search(r">=\s*([0-9]+)", expr).group(1))
+    window = re.search(r"\[([0-9]+)m\]", expr).group(1)
+    return threshold, minimum, int(window) * 60
+
+
 def _dataset_length(page: Any, chart: str, index: int = 0) -> int:
     return int(
         page.evaluate(f"window.mmrnetDashboard.charts.{chart}.data.datasets[{index}].data.length")
@@ -66,6 +91,12 @@ def _dataset_length(page: Any, chart: str, index: int = 0) -> int:
 
 def test_dashboard_live(browser: Any, live_service: LiveService, sample: Sample) -> None:
     post_segment(live_service.url, sample)  # something in the window before the page opens
+    degraded = httpx.post(  # and a one-camera request: its card and objects read amber
+        f"{live_service.url}/v1/segment",
+        files={"rgb": sample.multipart()["rgb"]},
+        timeout=60,
+    )
+    assert degraded.status_code == 200 and degraded.json()["mode"] == "rgb_only"
     page = browser.new_page(viewport={"width": 1400, "height": 1000})
     problems: list[str] = []
     page.on(
@@ -100,12 +131,24 @@ def test_dashboard_live(browser: Any, live_service: LiveService, sample: Sample)
     points_before = _dataset_length(page, "latency")
 
     request_id = f"ops-{uuid.uuid4().hex[:12]}"
-    body = post_segment(live_service.url, sample, request_id=request_id)
+    response = httpx.post(
+        f"{live_service.url}/v1/segment",
+        files=sample.multipart(),
+        data={"intrinsics": SAMPLE_INTRINSICS},
+        headers={"X-Request-ID": request_id},
+        timeout=60,
+    )
+    assert response.status_code == 200, response.text[:300]
+    body = response.json()
     assert body["request_id"] == request_id
     card = page.locator(f'[data-testid=gallery-card][data-id="{request_id}"]')
     card.wait_for(timeout=20_000)  # the dashboard polls every 2 s
     assert _dataset_length(page, "latency") > points_before  # the charts updated
     assert _dataset_length(page, "mc") == _dataset_length(page, "latency")
+    # the per-camera trend: one point per request and camera (null outside fused mode)
+    assert _dataset_length(page, "cameras", 0) == _dataset_length(page, "latency")
+    assert _dataset_length(page, "cameras", 1) == _dataset_length(page, "latency")
+    assert "median of the last" in page.locator("[data-testid=cameras-note]").inner_text()
     page.wait_for_function(  # its overlay thumbnail loaded
         f"""document.querySelector('[data-id="{request_id}"] img')?.naturalWidth > 0""",
         timeout=20_000,
@@ -132,8 +175,46 @@ def test_dashboard_live(browser: Any, live_service: LiveService, sample: Sample)
     assert health.count() == 2
     assert page.locator("[data-testid=kpi-count]").inner_text() != "–"
 
+    # Objects by verdict, the pick order numbered, the pick points listed.
+    verdicts = [rows.nth(k).get_attribute("data-verdict") for k in range(rows.count())]
+    assert verdicts == [o["verdict"] for o in body["objects"]]
+    ranks = page.locator("[data-testid=pick-rank] .rank")
+    assert ranks.count() == len(body["pick_order"]) >= 1
+    first = page.locator(f'[data-testid=object-row][data-id="{body["pick_order"][0]}"]')
+    assert first.locator("[data-testid=pick-rank]").inner_text() == "1"
+    assert "pick order: " in page.locator("[data-testid=detail-pick]").inner_text()
+    # A healthy fused mode reads green, not in alarm red.
+    assert body["mode"] == "fused"
+    mode_colour = page.evaluate("getComputedStyle(document.getElementById('kpi-mode')).color")
+    assert mode_colour == "rgb(46, 158, 79)", mode_colour
+    # The unsafe rate against the threshold its alert uses (docker/prometheus/alerts.yml).
+    threshold, minimum, window = unsafe_alert()
+    constants = page.evaluate(
+        "import('/dashboard/static/format.js').then((m) => "
+        "[m.UNSAFE_RATE_ALERT, m.UNSAFE_ALERT_MIN_OBJECTS, m.UNSAFE_ALERT_WINDOW_S])"
+    )
+    assert constants == [threshold, minimum, window]
+    sub = page.locator("[data-testid=kpi-unsafe-sub]").inner_text()
+    assert f"alert above {threshold * 100:.1f}%" in sub, sub
+    line = page.evaluate("window.mmrnetDashboard.charts.unsafe.data.datasets[2].data")
+    assert line and all(p["y"] == threshold for p in line)
+
     ARTIFACTS.mkdir(exist_ok=True)
     page.screenshot(path=str(ARTIFACTS / "dashboard.png"), full_page=True)
+    page.locator("[data-testid=detail]").screenshot(path=str(ARTIFACTS / "dashboard-detail.png"))
+
+    # The per-pass colours live in the debug view.
+    verdict_src = page.locator("[data-testid=detail-img]").get_attribute("src")
+    with page.expect_response(lambda r: "view=passes" in r.url and r.status == 200):
+        page.check("input[name=overlay-view][value=passes]")
+    page.wait_for_function(
+        f"document.getElementById('detail-img').src !== {verdict_src!r} && "
+        "document.getElementById('detail-img').naturalWidth > 0",
+        timeout=20_000,
+    )
+    page.locator("[data-testid=detail]").screenshot(
+        path=str(ARTIFACTS / "dashboard-debug-view.png")
+    )
     page.close()
     assert problems == []
 
@@ -144,6 +225,7 @@ def test_dashboard_static_assets_are_served(live_service: LiveService) -> None:
     for path in (
         "/dashboard",
         "/dashboard/static/app.js",
+        "/dashboard/static/cameras.js",
         "/dashboard/static/style.css",
         "/dashboard/static/vendor/chart.umd.min.js",
         "/dashboard/static/vendor/chartjs-chart-matrix.min.js",

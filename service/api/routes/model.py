@@ -6,6 +6,7 @@ from fastapi import APIRouter
 
 from service.api.deps import ModelDep, StateDep
 from service.api.schemas import ModelResponse
+from service.inference.provenance import card_summary
 
 router = APIRouter(tags=["model"])
 
@@ -13,4 +14,6 @@ router = APIRouter(tags=["model"])
 @router.get("/v1/model", response_model=ModelResponse)
 async def model_info(state: StateDep, model: ModelDep) -> ModelResponse:
     """Name, version, variant, input size, I/O signature and default thresholds."""
-    return ModelResponse.of(model.info, state.settings, state.ready, state.risk)
+    return ModelResponse.of(
+        model.info, state.settings, state.ready, state.risk, card_summary(state.card)
+    )

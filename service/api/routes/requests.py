@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import asyncio
 from functools import partial
-from typing import Annotated, Any
+from typing import Annotated, Any, Literal
 
 from fastapi import APIRouter, Query, Response
 
@@ -62,8 +62,14 @@ async def get_request(state: StateDep, request_id: str) -> RequestDetail:
         504: {"model": ErrorResponse, "description": "`timeout`"},
     },
 )
-async def request_overlay(state: StateDep, request_id: str) -> Response:
-    """The overlay PNG of a request in the window (rendered once, then cached)."""
+async def request_overlay(
+    state: StateDep,
+    request_id: str,
+    view: Annotated[Literal["verdict", "passes"], Query()] = "verdict",
+) -> Response:
+    """The overlay PNG of a request in the window (rendered once, then cached): ``verdict``
+    (objects by verdict, pick order, pick points) or ``passes`` (the debug view: the fused,
+    RGB-only and depth-only masks)."""
     entry = _entry(state, request_id)
     settings = state.settings
 
@@ -77,7 +83,12 @@ async def request_overlay(state: StateDep, request_id: str) -> Response:
             raise
         deadline = asyncio.get_running_loop().time() + settings.request_timeout_s
         job = partial(overlay.render_result, entry.result, settings.overlay_max_side)
+        if view != "verdict":
+            job = partial(job, view=view)
         return await state.limiter.run(job, deadline, measure=False)
 
-    png = await state.overlays.get_or_render(key_of(entry), render)
+    key = key_of(entry)
+    if view != "verdict":  # each view is cached on its own
+        key = (f"{key[0]}?view={view}", key[1])
+    png = await state.overlays.get_or_render(key, render)
     return Response(png, media_type="image/png")

@@ -49,6 +49,18 @@ _FORM: dict[str, Any] = {
                             "description": "metres per stored depth unit",
                         },
                         "include_unimodal": {"type": "boolean"},
+                        "intrinsics": {
+                            "type": "string",
+                            "description": "camera intrinsics in uploaded-image pixels: JSON "
+                            '{"fx", "fy", "cx", "cy"} (optionally "width", "height": the size '
+                            "they were calibrated at) or 'fx,fy,cx,cy'; default "
+                            "MMRNET_INTRINSICS; enables the 3D per object",
+                        },
+                        "camera_to_robot": {
+                            "type": "string",
+                            "description": "4x4 rigid camera-to-robot-base transform (metres), "
+                            "JSON rows or 16 numbers row-major; default MMRNET_CAMERA_TO_ROBOT",
+                        },
                     },
                 }
             }
@@ -72,7 +84,8 @@ _WHY: dict[int, str] = {
     "`rgb_wrong_bit_depth`, `depth_wrong_bit_depth` (not 16-bit / numeric), "
     "`depth_wrong_channels` (not [H, W] or [H, W, 1]), `depth_not_finite`, `depth_negative`, "
     "`size_mismatch`, `no_modality`, `no_usable_modality`, `unknown_field`, "
-    "`duplicate_field`, `not_a_file`, `invalid_field`.",
+    "`duplicate_field`, `not_a_file`, `invalid_field`, `invalid_intrinsics`, "
+    "`invalid_camera_to_robot` (the message says what is wrong with the field).",
     503: "Retry after `Retry-After` seconds: `queue_full`, `would_time_out` (the work ahead "
     "would not let it finish in MMRNET_REQUEST_TIMEOUT_S), `uploads_busy` "
     "(MMRNET_MAX_UPLOAD_BYTES_IN_FLIGHT), `out_of_memory`, `too_many_connections`, "
@@ -106,8 +119,10 @@ async def segment(
 async def segment_overlay(
     request: Request, state: StateDep, _: ModelDep, request_id: RequestIdDep
 ) -> Response:
-    """The same inputs; a PNG back: fused red, RGB-only yellow, depth-only green, unsafe marked
-    (longer side at most MMRNET_OVERLAY_MAX_SIDE)."""
+    """The same inputs; a PNG back: objects filled by verdict (safe green, unsafe red,
+    degraded amber), the pick order numbered at the pick points, reasons in a legend (longer
+    side at most MMRNET_OVERLAY_MAX_SIDE). The per-pass debug view:
+    GET /v1/requests/{id}/overlay.png?view=passes."""
     render = partial(render_result, max_side=state.settings.overlay_max_side)
     result, png, _elapsed = await handle_segment(request, state, request_id, "overlay", render)
     headers = {

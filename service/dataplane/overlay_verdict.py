@@ -1,0 +1,197 @@
+"""The overlay's ``verdict`` view: what a cell operator needs to see at a glance.
+
+Objects are filled translucent in the colour of their verdict, so the image underneath stays
+readable: safe green, unsafe red, degraded amber (one camera: the degraded-mode policy judged
+it, not the multimodal check). Each object in the pick order gets its rank in a white badge at
+its pick point, with the suction cup's footprint (a disc of the cup's radius on the fitted
+plane, projected: its squash shows the surface's tilt) and the surface normal as an arrow.
+Objects not picked are tagged with their id, and a legend in the emptiest corner says why.
+"""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+
+from service.dataplane.overlay import _contours, _mask_crop, overlay_size
+from service.dataplane.result import ObjectResult, SegmentResult, Verdict
+from service.dataplane.safety import primary_reason
+from service.perception.calibration import Intrinsics, project
+from service.perception.geometry import PickPoint
+
+VERDICT_COLOUR: dict[Verdict, tuple[int, int, int]] = {
+    "safe": (40, 180, 80),
+    "unsafe": (230, 50, 50),
+    "degraded": (240, 165, 0),
+}
+FILL_ALPHA = 0.42
+NORMAL_ARROW_M = 0.04  # drawn length of the surface normal
+FONT = cv2.FONT_HERSHEY_SIMPLEX
+DARK, WHITE = (20, 24, 30), (255, 255, 255)
+
+
+def reason_text(o: ObjectResult, result: SegmentResult) -> str:
+    """Why ``o`` is not picked, in a few words (its most severe reason)."""
+    if o.pick_safe:
+        g = o.geometry
+        if g is None:
+            return f"safe, no 3D ({result.geometry_unavailable or 'no depth'})"
+        return f"safe, no pick point: {(g.pick_unavailable or '').replace('_', ' ')}"
+    reason = primary_reason(o.reasons)
+    pol, params = result.policy, result.params
+    if reason == "risk_above_threshold" and o.risk is not None:
+        return f"risk {o.risk:.2f} >= {pol.risk_threshold:.2f}"
+    if reason == "mc_mask_below_threshold" and o.mc is not None:
+        return f"mask MC {o.mc.mask:.2f} < {params.mc_mask_threshold:.2f}"
+    if reason == "mc_box_below_threshold" and o.mc is not None:
+        return f"box MC {o.mc.box:.2f} < {params.mc_box_threshold:.2f}"
+    if reason == "degraded_low_score":
+        return f"one camera, score {o.score:.2f} < {pol.degraded_score_threshold:.2f}"
+    if reason == "degraded_mode":
+        return "one camera: no consistency check"
+    return reason.replace("_", " ")
+
+
+def _footprint(pick: PickPoint, intr: Intrinsics, s: tuple[float, float]) -> np.ndarray:
+    """The cup's disc on the pick point's plane, projected: int32 polygon [16, 1, 2]."""
+    n = pick.normal
+    a = np.cross(n, [1.0, 0.0, 0.0] if abs(n[0]) < 0.9 else [0.0, 1.0, 0.0])
+    a /= np.linalg.norm(a)
+    b = np.cross(n, a)
+    t = np.linspace(0, 2 * np.pi, 16, endpoint=False)
+    ring = pick.point + pick.radius_m * (np.cos(t)[:, None] * a + np.sin(t)[:, None] * b)
+    px = project(ring, intr) * s
+    return np.round(px).astype(np.int32).reshape(-1, 1, 2)
+
+
+def _text(img: np.ndarray, text: str, org: tuple[int, int], scale: float, colour, thick: int):
+    cv2.putText(img, text, org, FONT, scale, DARK, thick + 2, cv2.LINE_AA)
+    cv2.putText(img, text, org, FONT, scale, colour, thick, cv2.LINE_AA)
+
+
+def _badge(img: np.ndarray, centre: tuple[int, int], label: str, scale: float, thick: int):
+    (tw, th), _ = cv2.getTextSize(label, FONT, scale, thick)
+    r = max(tw, th) // 2 + 3 * thick
+    cv2.circle(img, centre, r + thick, DARK, -1, cv2.LINE_AA)
+    cv2.circle(img, centre, r, WHITE, -1, cv2.LINE_AA)
+    org = (centre[0] - tw // 2, centre[1] + th // 2)
+    cv2.putText(img, label, org, FONT, scale, DARK, thick, cv2.LINE_AA)
+
+
+def _draw_pick(
+    img: np.ndarray,
+    pick: PickPoint,
+    intr: Intrinsics,
+    s: tuple[float, float],
+    label: str,
+    scale: float,
+    thin: int,
+) -> None:
+    """The cup's footprint and centre, the normal as an arrow, the rank in a badge beside."""
+    p = (round(pick.pixel[0] * s[0]), round(pick.pixel[1] * s[1]))
+    ring = _footprint(pick, intr, s)
+    cv2.polylines(img, [ring], True, DARK, thin + 2, cv2.LINE_AA)
+    cv2.polylines(img, [ring], True, WHITE, thin, cv2.LINE_AA)
+    tip = project(pick.point + NORMAL_ARROW_M * pick.normal, intr) * s
+    tip_px = (round(float(tip[0])), round(float(tip[1])))
+    if abs(tip_px[0] - p[0]) + abs(tip_px[1] - p[1]) >= 3:
+        cv2.arrowedLine(img, p, tip_px, DARK, thin + 2, cv2.LINE_AA, tipLength=0.3)
+        cv2.arrowedLine(img, p, tip_px, (120, 220, 255), thin, cv2.LINE_AA, tipLength=0.3)
+    cv2.circle(img, p, 2 * thin, DARK, -1, cv2.LINE_AA)
+    cv2.circle(img, p, thin, WHITE, -1, cv2.LINE_AA)
+    # The badge up and to the left, away from the arrow when it points that way.
+    side = -1 if tip_px[0] >= p[0] else 1
+    off = 9 * thin
+    h, w = img.shape[:2]
+    centre = (min(max(p[0] + side * off, off), w - off), min(max(p[1] - off, off), h - off))
+    _badge(img, centre, label, scale, thin)
+
+
+def _legend_corner(cover: np.ndarray, w: int, h: int) -> tuple[int, int]:
+    """The top-left of a ``w`` x ``h`` box in the corner whose box covers the fewest object
+    pixels (``cover`` bool, the drawn size)."""
+    hh, ww = cover.shape
+    m = 4
+    corners = [(m, m), (ww - w - m, m), (m, hh - h - m), (ww - w - m, hh - h - m)]
+    corners = [(max(0, x), max(0, y)) for x, y in corners]
+    return min(corners, key=lambda c: int(cover[c[1] : c[1] + h, c[0] : c[0] + w].sum()))
+
+
+def _legend(img: np.ndarray, cover: np.ndarray, lines: list[tuple[str, tuple]], scale, thick):
+    """Lines of (text, colour swatch) in a translucent dark box."""
+    if not lines:
+        return
+    sizes = [cv2.getTextSize(t, FONT, scale, thick)[0] for t, _ in lines]
+    line_h = max(s[1] for s in sizes) + 5 * thick
+    sw = line_h - 4 * thick
+    w = min(img.shape[1] - 8, max(s[0] for s in sizes) + sw + 12 * thick)
+    h = min(img.shape[0] - 8, line_h * len(lines) + 6 * thick)
+    x, y = _legend_corner(cover, w, h)
+    box = img[y : y + h, x : x + w]
+    box[:] = (0.35 * box + 0.65 * np.array(DARK)).astype(np.uint8)
+    for i, (text, colour) in enumerate(lines):
+        base = y + 3 * thick + line_h * (i + 1) - 4 * thick
+        if base > y + h:
+            break
+        if colour is not None:
+            top = base - sw + thick
+            cv2.rectangle(img, (x + 4 * thick, top), (x + 4 * thick + sw, top + sw), colour, -1)
+        cv2.putText(img, text, (x + sw + 8 * thick, base), FONT, scale, WHITE, thick, cv2.LINE_AA)
+
+
+def render_verdicts(result: SegmentResult, max_side: int | None = None) -> bytes:
+    """PNG bytes of the verdict view of ``result``, its longer side at most ``max_side``."""
+    width, height = result.width, result.height
+    out_w, out_h = overlay_size(width, height, max_side)
+    sx, sy = out_w / width, out_h / height
+    bg = result.background
+    img = cv2.resize(bg, (out_w, out_h), interpolation=cv2.INTER_LINEAR)
+    grey = img.mean(axis=2, keepdims=True)
+    img = (0.65 * img + 0.35 * grey).astype(np.uint8)  # muted, so the fills read at once
+    thin = max(1, round(min(out_w, out_h) / 480))
+    scale = 0.36 * thin + 0.06 * (min(out_w, out_h) >= 360)
+
+    crops = [_mask_crop(o.rle, sx, sy, (out_w, out_h)) for o in result.objects]
+    fill = img.copy()
+    cover = np.zeros((out_h, out_w), bool)
+    for o, (crop, x0, y0) in zip(result.objects, crops, strict=True):
+        if crop.size:
+            on = crop.astype(bool)
+            fill[y0 : y0 + crop.shape[0], x0 : x0 + crop.shape[1]][on] = VERDICT_COLOUR[o.verdict]
+            cover[y0 : y0 + crop.shape[0], x0 : x0 + crop.shape[1]] |= on
+    img[cover] = ((1 - FILL_ALPHA) * img[cover] + FILL_ALPHA * fill[cover]).astype(np.uint8)
+    for o, (crop, x0, y0) in zip(result.objects, crops, strict=True):
+        cv2.drawContours(img, _contours(crop, x0, y0), -1, VERDICT_COLOUR[o.verdict], thin)
+
+    rank = {obj_id: k + 1 for k, obj_id in enumerate(result.pick_order)}
+    intr = result.calibration.intrinsics if result.calibration is not None else None
+    lines: list[tuple[str, tuple | None]] = []
+    groups: dict[tuple[str, Verdict], list[int]] = {}
+    for o, (crop, x0, y0) in zip(result.objects, crops, strict=True):
+        pick = o.geometry.pick if o.geometry is not None else None
+        if o.id in rank and pick is not None and intr is not None:
+            _draw_pick(img, pick, intr, (sx, sy), str(rank[o.id]), scale, thin)
+            continue
+        if crop.size:  # the id at the mask's centre of mass, tied to the object
+            ys, xs = np.nonzero(crop)
+            org = (x0 + int(xs.mean()) - 4 * thin, y0 + int(ys.mean()) + 4 * thin)
+            _text(img, f"{'X' if not o.pick_safe else ''}{o.id}", org, scale, WHITE, thin)
+        why = reason_text(o, result)
+        group = groups.setdefault((why, o.verdict), [])
+        group.append(o.id)
+    for (why, verdict), ids in groups.items():  # one line per reason (degraded: one for all)
+        shown = ",".join(map(str, ids[:6])) + ("..." if len(ids) > 6 else "")
+        lines.append((f"{shown} {why}", VERDICT_COLOUR[verdict]))
+
+    counts = {v: sum(o.verdict == v for o in result.objects) for v in VERDICT_COLOUR}
+    n_pick = len(result.pick_order)
+    head = [(f"{result.mode.value}: {n_pick} to pick" + (", 1 first" if n_pick else ""), None)]
+    key = [(f"{v} {counts[v]}", VERDICT_COLOUR[v]) for v in VERDICT_COLOUR if counts[v]]
+    room = max(1, int(0.5 * out_h) // (12 * thin + 4) - len(head) - len(key))
+    if len(lines) > room:
+        lines = [*lines[: room - 1], (f"+{len(lines) - room + 1} more: see the objects", None)]
+    _legend(img, cover, head + key + lines, 0.9 * scale, thin)
+    ok, png = cv2.imencode(".png", cv2.cvtColor(img, cv2.COLOR_RGB2BGR))
+    if not ok:  # pragma: no cover - OpenCV always encodes uint8 RGB
+        raise RuntimeError("PNG encoding failed")
+    return png.tobytes()

@@ -1,0 +1,95 @@
+"""What ships beside the ONNX model, checked against it: its model card and its risk model.
+
+Both name the model file they describe by sha256. A card or risk model of another file would
+make the service report figures, or apply an operating point, that were measured on a different
+model, so either mismatch refuses the start (the service stays live and never ready).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import logging
+from pathlib import Path
+from typing import Any
+
+from service.inference.session import ModelLoadError
+from service.perception.risk import RiskModel
+from service.settings import Settings
+
+log = logging.getLogger("mmrnet.inference")
+
+
+def file_sha256(path: Path) -> str:
+    return hashlib.sha256(path.read_bytes()).hexdigest()
+
+
+def load_card(model_path: Path, model_sha256: str) -> dict[str, Any] | None:
+    """The model card beside the model (``<stem>.json``), or None when there is none."""
+    path = model_path.with_suffix(".json")
+    if not path.is_file():
+        log.warning("no model card %s: /v1/model will not report its evaluation", path)
+        return None
+    try:
+        card = json.loads(path.read_text())
+    except (OSError, ValueError) as exc:
+        raise ModelLoadError(f"model card {path} is unreadable: {exc}") from exc
+    if card.get("sha256") != model_sha256:
+        raise ModelLoadError(
+            f"model card {path} describes a file with sha256 {card.get('sha256')}, not "
+            f"{model_path} ({model_sha256}): re-export the model or restore its card"
+        )
+    return card
+
+
+def load_risk_model(settings: Settings, model_sha256: str) -> RiskModel | None:
+    """The pick-risk model fitted with the served model, checked against it.
+
+    The "risk" safety policy refuses to run without one, and a risk model fitted on another
+    model file (by sha256) is refused: its operating point would mean nothing.
+    """
+    path = settings.resolved_risk_path
+    if not path.is_file():
+        if settings.safety_policy == "risk":
+            raise ModelLoadError(
+                f"MMRNET_SAFETY_POLICY=risk needs the model's risk model {path}: fit it with "
+                "`mmrnet fit-risk`, point MMRNET_RISK_PATH at it, or set MMRNET_SAFETY_POLICY=mc"
+            )
+        return None
+    try:
+        risk = RiskModel.load(path)
+    except (OSError, ValueError, KeyError) as exc:
+        raise ModelLoadError(f"risk model {path} is unreadable: {exc}") from exc
+    fitted_on = risk.meta.get("model_sha256")
+    if fitted_on != model_sha256:
+        raise ModelLoadError(
+            f"risk model {path} was fitted on a model with sha256 {fitted_on}, not on "
+            f"{settings.model_path} ({model_sha256}): refit it with `mmrnet fit-risk`"
+        )
+    log.info("pick risk from %s: unsafe at risk >= %.3f", path, risk.threshold)
+    return risk
+
+
+def card_summary(card: dict[str, Any] | None) -> dict[str, Any] | None:
+    """What /v1/model reports of the card: version, training, mask AP and pick-risk figures."""
+    if card is None:
+        return None
+    evaluation = card.get("evaluation") or {}
+    splits = evaluation.get("splits", {})
+    risk = card.get("pick_risk") or {}
+    return {
+        "version": card.get("version"),
+        "training_steps": card.get("training", {}).get("steps"),
+        "mask_ap": {
+            split: {c: round(v["mask_ap"], 1) for c, v in r.get("ap", {}).items()}
+            for split, r in splits.items()
+        },
+        "pick_risk": {
+            split: {
+                "auroc": round(r["auroc"]["risk"], 3),
+                "bad_flagged": round(r["at_operating_point"]["bad_flagged"], 3),
+                "good_flagged": round(r["at_operating_point"]["good_flagged"], 3),
+            }
+            for split, r in risk.get("splits", {}).items()
+        },
+    }
