@@ -64,7 +64,8 @@ def test_a_checkpoint_without_segments_is_one_segment() -> None:
 
 
 def test_the_bundled_card_from_before_still_renders() -> None:
-    card = json.loads((REPO / "models" / "mmrnet_default.json").read_text())
+    # The 0.2.0 card as it was committed, before segments and the condition vocabulary.
+    card = json.loads((REPO / "tests" / "data" / "card_0.2.0.json").read_text())
     assert "segments" not in card["training"]  # written before segments were recorded
     assert "both" in card["evaluation"]["splits"]["test"]["ap"]  # and the condition words
     (segment,) = card_segments(card)

@@ -49,11 +49,12 @@ def test_ground_truth_normal_is_recorded(dataset: Path) -> None:
 def test_centroid_and_normal_errors_on_matched_detections(dataset: Path, model_path: Path) -> None:
     report = evaluate(in_process(model_path, threads=2), [dataset], None)
     o = report["overall"]
-    assert o["matched"] >= 10, o  # the bundled model 0.2.0 matches 25 of the 35 objects
+    assert o["matched"] >= 10, o  # bundled model 0.2.0: 25 of the 35 objects; 0.3.0: 30
     assert o["with_centroid"] >= 0.9 * o["matched"]
     assert o["with_pick_point"] >= 0.7 * o["matched"]
-    # Measured on these 4 scenes with the bundled model 0.2.0: 5.8 mm and 7.4 degrees; the
-    # issue's goal, on a 60-scene split (mmrnet geometry-eval), is <= 10 mm and <= 10 degrees.
+    # Measured on these 4 scenes: 5.8 mm and 7.4 degrees (bundled model 0.2.0), 5.1 mm and
+    # 5.1 degrees (0.3.0); the goal, on a 60-scene split (mmrnet geometry-eval), is
+    # <= 10 mm and <= 10 degrees.
     assert o["centroid_mm"]["median"] <= 12.0, o
     assert o["normal_deg"]["median"] <= 12.0, o
 

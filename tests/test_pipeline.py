@@ -15,6 +15,7 @@ torch = pytest.importorskip("torch")
 pytest.importorskip("pybullet")
 
 from model_export.checkpoint.load import load_checkpoint  # noqa: E402
+from model_export.checkpoint.meta import read_checkpoint  # noqa: E402
 from model_export.data.dataset import BinPickingDataset  # noqa: E402
 from model_export.evaluation import presence_of  # noqa: E402
 from model_export.onnx_export import export_onnx  # noqa: E402
@@ -83,9 +84,19 @@ def test_export_writes_groupnorm_as_per_channel_means(trained: dict[str, Path]) 
 def parity(trained: dict[str, Path]) -> tuple[TorchPredictor, OnnxPredictor, BinPickingDataset]:
     """The trained checkpoint eager and exported, at the parity score threshold."""
     model, _ = load_checkpoint(trained["run"] / "last.pt", {"score_threshold": PARITY_THRESHOLD})
+    # The raw weights: after a few steps the EMA is still close to the random initialisation,
+    # which amplifies float32 differences far beyond what a trained model shows.
+    model.load_state_dict(read_checkpoint(trained["run"] / "last.pt")["model"])
     path = trained["root"] / "parity.onnx"
     export_onnx(model, path, ("fused", "rgb", "depth"), "parity", "0")
-    return TorchPredictor(model), OnnxPredictor(path), BinPickingDataset(trained["data"], (96, 128))
+    # One thread each: a barely trained model has many scores within float noise of each
+    # other, and threaded reductions reorder sums differently in the two runtimes.
+    torch.set_num_threads(1)
+    return (
+        TorchPredictor(model),
+        OnnxPredictor(path, threads=1),
+        BinPickingDataset(trained["data"], (96, 128)),
+    )
 
 
 @pytest.mark.parametrize("condition", CONDITIONS)
@@ -98,8 +109,11 @@ def test_onnx_matches_eager_torch_on_generated_scenes(
     for i in range(len(dataset)):
         s = dataset[i]
         a, b = eager(s.rgb, s.depth, presence), onnx(s.rgb, s.depth, presence)
-        for name, det in a.passes.items():
-            other = b.passes[name]
+        # With one modality the service reads only the fused pass; the graph's other passes
+        # then see one or no modality and are never used (nor exactly defined).
+        used = a.passes if condition is Condition.FUSED else {Condition.FUSED: None}
+        for name in used:
+            det, other = a.passes[name], b.passes[name]
             # Scores within float noise of the threshold may fall either side of it.
             x, y = det.scores > MARGIN, other.scores > MARGIN
             assert x.sum() == y.sum()

@@ -14,6 +14,7 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 
+import cv2
 import numpy as np
 
 from service.dataplane.errors import CalibrationError
@@ -25,15 +26,22 @@ from service.perception.calibration import (
     parse_intrinsics,
     parse_rigid_transform,
 )
-from service.perception.geometry import GeometryParams, ObjectGeometry, objects_geometry
-from service.perception.masks import paste_mask, paste_window
+from service.perception.geometry import (
+    GeometryParams,
+    ObjectGeometry,
+    grid_step,
+    objects_geometry,
+)
+from service.perception.masks import paste_window
 from service.settings import Settings
 
 # Why a whole request has no 3D (``geometry_unavailable``); stable API values.
 NO_DEPTH = "no_depth"
 NO_INTRINSICS = "no_intrinsics"
 
-Crop = tuple[np.ndarray, int, int]  # bool mask over its window, window's (x0, y0)
+# An object's mask sampled at its grid step over its paste window: (mask, window's x0, y0,
+# the window's (height, width), step).
+Crop = tuple[np.ndarray, int, int, tuple[int, int], int]
 
 
 def intrinsics_field(raw: str) -> Intrinsics:
@@ -103,16 +111,57 @@ def geometry_params(settings: Settings, width: int, height: int) -> GeometryPara
     )
 
 
+def _paste_sampled(
+    box: np.ndarray, prob: np.ndarray, window: tuple[int, int, int, int], scale, step: int
+) -> np.ndarray:
+    """``paste_mask(box, prob, window, scale=scale)[::step, ::step]``, computed at the step:
+    the same affine map (box-frame grid to window pixel centres, as RoIAlign samples) divided
+    by ``step``, so each output pixel samples where the full paste would (step**2 less work)."""
+    ix0, iy0, ix1, iy1 = window
+    sy, sx = scale
+    x0, y0, x1, y1 = box[0] * sx, box[1] * sy, box[2] * sx, box[3] * sy
+    bw, bh = max(x1 - x0, 1e-3), max(y1 - y0, 1e-3)
+    m = prob.shape[0]
+    affine = (
+        np.array(
+            [
+                [bw / m, 0, x0 - ix0 + bw / (2 * m) - 0.5],
+                [0, bh / m, y0 - iy0 + bh / (2 * m) - 0.5],
+            ],
+            dtype=np.float64,
+        )
+        / step
+    )
+    size = (-(-(ix1 - ix0) // step), -(-(iy1 - iy0) // step))
+    warped = cv2.warpAffine(
+        prob.astype(np.float32, copy=False), affine, size, flags=cv2.INTER_LINEAR,
+        borderMode=cv2.BORDER_CONSTANT, borderValue=0.0,
+    )  # fmt: skip
+    return warped > 0.5
+
+
 def mask_crops(
-    pass_output: PassOutput, threshold: float, scale: tuple[float, float], width: int, height: int
+    pass_output: PassOutput,
+    threshold: float,
+    scale: tuple[float, float],
+    width: int,
+    height: int,
+    params: GeometryParams,
 ) -> list[Crop]:
-    """The masks of the detections ``detections_at`` keeps, over their paste windows: the same
-    pasting as their RLEs (``rle.masks_to_rles``), so the 3D uses exactly the served masks."""
+    """The masks of the detections ``detections_at`` keeps, over their paste windows, sampled
+    at each object's grid step: the same pasting as their RLEs (``rle.masks_to_rles``), so
+    the 3D uses the served masks, at the pixels it measures."""
     keep = pass_output.scores >= threshold
     crops: list[Crop] = []
     for box, prob in zip(pass_output.boxes[keep], pass_output.masks[keep], strict=True):
         window = paste_window(box, height, width, scale)
-        crops.append((paste_mask(box, prob, window, scale=scale), window[0], window[1]))
+        ix0, iy0, ix1, iy1 = window
+        step = grid_step(iy1 - iy0, ix1 - ix0, params)
+        if ix1 <= ix0 or iy1 <= iy0:
+            crops.append((np.zeros((0, 0), bool), ix0, iy0, (0, 0), step))
+            continue
+        mask = _paste_sampled(box, prob, window, scale, step)
+        crops.append((mask, ix0, iy0, (iy1 - iy0, ix1 - ix0), step))
     return crops
 
 
@@ -122,8 +171,8 @@ def object_geometries(
     """Each object's 3D from ``depth`` (float32 [H, W] metres at the upload size), all objects
     in one batch (their plane fits run together)."""
     items = [
-        (crop, depth[y0 : y0 + crop.shape[0], x0 : x0 + crop.shape[1]], x0, y0)
-        for crop, x0, y0 in crops
+        (mask, depth[y0 : y0 + h, x0 : x0 + w], x0, y0, step)
+        for mask, x0, y0, (h, w), step in crops
     ]
     return objects_geometry(items, calibration.intrinsics, params, calibration.camera_to_robot)
 

@@ -31,22 +31,22 @@ REASON_ORDER: tuple[str, ...] = (
 class PickPolicy:
     """The thresholds one request is judged by."""
 
-    safety_policy: SafetyPolicy
-    risk_threshold: float | None  # risk at or above this: unsafe (the "risk" policy)
     mc_mask_threshold: float  # mask MC below this: unsafe
     mc_box_threshold: float  # box MC below this: unsafe
     # One modality (no MC): "unsafe" marks every object unsafe; "score" keeps objects whose
     # detection score reaches degraded_score_threshold.
     degraded_policy: DegradedPolicy
     degraded_score_threshold: float
+    safety_policy: SafetyPolicy = "mc"
+    risk_threshold: float | None = None  # risk at or above this: unsafe (the "risk" policy)
 
 
 def decide_safety(
     condition: Condition,
     score: float,
     mc: ObjectMC | None,
-    risk: float | None,
     policy: PickPolicy,
+    risk: float | None = None,
 ) -> list[str]:
     """Reasons an object is not pick-safe (empty: safe)."""
     if condition is not Condition.FUSED or mc is None:

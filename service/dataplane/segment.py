@@ -138,7 +138,7 @@ def run_segment(
             mc_k = object_mc(mc, k) if mc is not None else None
             score = float(fused.scores[k])
             risk = float(risks[k]) if risks is not None else None
-            reasons = decide_safety(condition, score, mc_k, risk, policy)
+            reasons = decide_safety(condition, score, mc_k, policy, risk)
             objects.append(
                 ObjectResult(
                     id=k,
@@ -160,8 +160,8 @@ def run_segment(
         elif calibration is None:
             unavailable = NO_INTRINSICS
         else:
-            crops = mask_crops(out.passes[Condition.FUSED], thr, scale, width, height)
             gp = geometry_params(settings, width, height)
+            crops = mask_crops(out.passes[Condition.FUSED], thr, scale, width, height, gp)
             for o, g in zip(
                 objects,
                 object_geometries(crops, depth.registered, calibration, gp),

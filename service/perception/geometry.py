@@ -52,6 +52,7 @@ __all__ = [
     "check_intrinsics_for",
     "fit_plane",
     "fit_planes",
+    "grid_step",
     "object_geometry",
     "objects_geometry",
     "parse_intrinsics",
@@ -82,7 +83,7 @@ class GeometryParams:
     outlier_mads: float = 4.0  # depths beyond this many robust sigmas of the median dropped
     outlier_floor_m: float = 0.01  # ... but never closer than this to the median
     grid_side: int = 48  # masks are sampled on a grid of at most this many px per side
-    candidates: int = 6  # cup positions tried per object
+    candidates: int = 4  # cup positions tried per object
 
 
 @dataclass(frozen=True)
@@ -182,20 +183,31 @@ class _Candidates:
     disc_size: int
 
 
+def grid_step(height: int, width: int, p: GeometryParams = GeometryParams()) -> int:
+    """The sampling step of an object's crop: every ``s``-th pixel, at most ``p.grid_side`` a
+    side."""
+    return max(1, math.ceil(max(height, width) / p.grid_side))
+
+
 def _measure(
     index: int,
     mask: np.ndarray,
     depth: np.ndarray,
     origin: tuple[int, int],
+    step: int | None,
     intr: Intrinsics,
     p: GeometryParams,
     camera_to_robot: np.ndarray | None,
 ) -> ObjectGeometry | _Candidates:
-    """Valid fraction, robust centroid and extent of one object, and its cup candidates."""
+    """Valid fraction, robust centroid and extent of one object, and its cup candidates.
+    ``step`` None: ``mask`` is at full resolution; else already sampled every ``step``-th
+    pixel (``mask[i, j]`` is upload pixel ``(x0 + j * step, y0 + i * step)``)."""
     x0, y0 = origin
-    h, w = mask.shape
-    s = max(1, math.ceil(max(h, w) / p.grid_side))
-    m = np.ascontiguousarray(mask[::s, ::s])
+    if step is None:
+        s = grid_step(*mask.shape, p)
+        m = np.ascontiguousarray(mask[::s, ::s])
+    else:
+        s, m = step, np.ascontiguousarray(mask)
     d = depth[::s, ::s]
     n_mask = int(np.count_nonzero(m))
     if n_mask == 0:
@@ -364,18 +376,20 @@ def _choose(
 
 
 def objects_geometry(
-    objects: Sequence[tuple[np.ndarray, np.ndarray, int, int]],
+    objects: Sequence[tuple[np.ndarray, np.ndarray, int, int, int | None]],
     intr: Intrinsics,
     p: GeometryParams = GeometryParams(),
     camera_to_robot: np.ndarray | None = None,
 ) -> list[ObjectGeometry]:
-    """The 3D of each object ``(mask, depth, x0, y0)``: ``mask`` bool [h, w] is its crop at
-    upload pixel (``x0``, ``y0``), ``depth`` float32 [h, w] metres the registered depth over
-    the same crop (0/NaN/out of range: invalid); ``intr`` at the upload size."""
+    """The 3D of each object ``(mask, depth, x0, y0, step)``: ``depth`` float32 [h, w] metres
+    is the registered depth over the object's crop at upload pixel (``x0``, ``y0``) (0/NaN/out
+    of range: invalid); ``mask`` bool is the object over the same crop, [h, w] with ``step``
+    None, else sampled every ``grid_step``-th pixel (a mask pasted straight at that step costs
+    that much less); ``intr`` at the upload size."""
     out: list[ObjectGeometry | None] = [None] * len(objects)
     pending: list[_Candidates] = []
-    for i, (mask, depth, x0, y0) in enumerate(objects):
-        g = _measure(i, mask, depth, (x0, y0), intr, p, camera_to_robot)
+    for i, (mask, depth, x0, y0, step) in enumerate(objects):
+        g = _measure(i, mask, depth, (x0, y0), step, intr, p, camera_to_robot)
         if isinstance(g, _Candidates):
             pending.append(g)
         else:
@@ -396,4 +410,4 @@ def object_geometry(
     camera_to_robot: np.ndarray | None = None,
 ) -> ObjectGeometry:
     """The 3D of one object (see :func:`objects_geometry`)."""
-    return objects_geometry([(mask, depth, x0, y0)], intr, p, camera_to_robot)[0]
+    return objects_geometry([(mask, depth, x0, y0, None)], intr, p, camera_to_robot)[0]

@@ -103,7 +103,8 @@ def test_dockerfile_shape() -> None:
     env = env_of(runtime)
     assert env["MMRNET_MODEL_PATH"] == "/opt/mmrnet/models/mmrnet_default.onnx"
     runtime_copies = context_copies(runtime)
-    assert (["models/mmrnet_default.*"], "/opt/mmrnet/models/") in runtime_copies
+    bundled = [f"models/mmrnet_default{s}" for s in (".onnx", ".risk.json", ".json", ".md")]
+    assert (bundled, "/opt/mmrnet/models/") in runtime_copies
     assert any(dest == env["MMRNET_DASHBOARD_DIR"] for _, dest in runtime_copies)
 
 
