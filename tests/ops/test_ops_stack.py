@@ -199,11 +199,12 @@ def test_prometheus_scrapes_the_service(
         return any(t["labels"]["job"] == "mmrnet" and t["health"] == "up" for t in targets)
 
     wait_for(target_up, 30, "the mmrnet target to be up")
+    # Fused requests only, as counted below: other tests may have sent one-modality requests.
     before = sum(
         float(s["value"][1])
-        for s in prom_api(prometheus, "query", query='mmrnet_segment_mode_total{job="mmrnet"}')[
-            "result"
-        ]
+        for s in prom_api(
+            prometheus, "query", query='mmrnet_segment_mode_total{job="mmrnet", mode="fused"}'
+        )["result"]
     )
     sent = 3
     for _ in range(sent):
