@@ -10,7 +10,6 @@ old condition keys (``model_export.conditions``): both still render.
 
 from __future__ import annotations
 
-import hashlib
 import json
 import os
 from pathlib import Path
@@ -20,6 +19,7 @@ from model_export.checkpoint.meta import is_complete, segments_of
 from model_export.evaluation import EvalReport
 from model_export.plain import from_plain
 from service.contract import CONDITIONS, Condition
+from service.inference.provenance import file_sha256
 
 if TYPE_CHECKING:  # torch: the card is read and rendered without it
     import torch
@@ -111,10 +111,6 @@ def hardware_description(device: torch.device | None = None) -> str:
     if device.type == "cuda":
         return torch.cuda.get_device_name(device)
     return f"CPU, {torch.get_num_threads()} threads ({os.cpu_count()} cores)"
-
-
-def file_sha256(path: Path) -> str:
-    return hashlib.sha256(path.read_bytes()).hexdigest()
 
 
 def model_card(

@@ -14,7 +14,6 @@ and the calibration error. The figures go into the model card under ``pick_risk`
 from __future__ import annotations
 
 import argparse
-import hashlib
 import json
 from pathlib import Path
 from typing import Any
@@ -22,6 +21,7 @@ from typing import Any
 import numpy as np
 
 from model_export.risk.collect import Evidence, collect
+from service.inference.provenance import file_sha256
 from service.perception.risk import RiskModel
 
 RULE = "flag at least {catch:.0%} of bad detections on {split}, then as few good ones as possible"
@@ -94,7 +94,7 @@ def run(args: argparse.Namespace) -> int:
     # The evidence needs no verdicts: collect under the MC policy, which needs no risk model.
     settings = Settings(model_path=args.onnx, safety_policy="mc")
     model = OnnxModel(args.onnx, settings.intra_op_threads, settings.inter_op_threads)
-    sha = hashlib.sha256(args.onnx.read_bytes()).hexdigest()
+    sha = file_sha256(args.onnx)
     fit_evidence = collect(model, args.fit, settings, args.limit)
     meta = {
         "model": args.onnx.name,
@@ -112,7 +112,7 @@ def run(args: argparse.Namespace) -> int:
     print(f"wrote {out} (operating point: risk >= {risk_model.threshold:.3f} is unsafe)")
     summary: dict[str, Any] = {
         "file": out.name,
-        "sha256": hashlib.sha256(out.read_bytes()).hexdigest(),
+        "sha256": file_sha256(out),
         "threshold": risk_model.threshold,
         "rule": meta["rule"],
         "command": args.command_line,
