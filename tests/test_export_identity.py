@@ -1,4 +1,7 @@
-"""A fixed model exported now gives bit-identical outputs to its export before the refactor."""
+"""A fixed model exported now gives the outputs of its export before the refactor: the same
+detections, equal to the reference bit for bit on the machine that made it and within float
+rounding on others (their kernels round differently: on a 2-core AMD EPYC with AVX2 against the
+Intel reference, boxes differed by up to 0.002 px, scores by 2e-5, mask probabilities by 1.2e-4)."""
 
 from __future__ import annotations
 
@@ -13,7 +16,7 @@ from arch_fixture import REFERENCE, run_onnx, seeded_state_dict
 
 
 @pytest.mark.slow
-def test_export_is_bit_identical_to_the_pre_refactor_reference(tmp_path: Path) -> None:
+def test_export_matches_the_pre_refactor_reference(tmp_path: Path) -> None:
     import torch
 
     from model_export.export import export_onnx
@@ -30,4 +33,6 @@ def test_export_is_bit_identical_to_the_pre_refactor_reference(tmp_path: Path) -
     assert set(got) == set(reference.files)
     assert sum(len(reference[k]) for k in reference.files if k.endswith("_scores")) > 100
     for key in reference.files:
-        assert np.array_equal(got[key], reference[key]), key
+        assert got[key].shape == reference[key].shape, key  # the same detections
+        tol = 0.01 if key.endswith("_boxes") else 5e-4  # pixels; scores and probabilities
+        np.testing.assert_allclose(got[key], reference[key], rtol=0, atol=tol, err_msg=key)

@@ -17,6 +17,8 @@ from model_export.risk.metrics import (
     flag_rates,
 )
 from service.perception.consistency import mc_scores
+from service.perception.depth_evidence import DepthEvidence, depth_evidence
+from service.perception.masks import encode_rle
 from service.perception.risk import FEATURES, RiskModel, Tree, risk_features
 
 
@@ -89,13 +91,16 @@ def test_features_from_mc() -> None:
     masks[0, :10, :10] = True
     masks[1, 20:30, 20:40] = True
     mc = mc_scores(boxes, masks, {"rgb": (boxes, masks), "depth": (boxes[:1], masks[:1])})
+    depth = DepthEvidence(*(np.array([0.1, 0.2]) * (k + 1) for k in range(4)))
     f = risk_features(
         scores=np.array([0.9, 0.7]),
         boxes=boxes,
         areas=masks.sum((1, 2)),
         mask_confidence=np.array([0.95, 0.6]),
         mask_uncertainty=np.array([0.1, 0.5]),
+        rles=encode_rle(masks),
         mc=mc,
+        depth=depth,
         width=60,
         height=50,
     )
@@ -106,6 +111,73 @@ def test_features_from_mc() -> None:
     assert np.allclose(col["touches_border"], [1, 0]) and np.allclose(col["compactness"], 1.0)
     assert np.allclose(col["objects_in_image"], 2)
     assert np.allclose(col["mask_confidence"], [0.95, 0.6])
+    assert np.allclose(col["overlap_mask_iou"], 0) and np.allclose(col["overlap_box_iou"], 0)
+    assert np.allclose(col["depth_invalid_share"], [0.1, 0.2])
+    assert np.allclose(col["depth_inside_step"], [0.4, 0.8])
+
+
+def test_overlap_features_see_a_duplicate_below_a_higher_score() -> None:
+    boxes = np.array([[0, 0, 10, 10], [0, 0, 10, 5], [30, 30, 40, 40]], np.float64)
+    masks = np.zeros((3, 50, 60), bool)
+    masks[0, :10, :10] = True
+    masks[1, :5, :10] = True  # the top half of object 0
+    masks[2, 30:40, 30:40] = True
+    mc = mc_scores(boxes, masks, {"rgb": (boxes, masks), "depth": (boxes, masks)})
+    f = risk_features(
+        scores=np.array([0.9, 0.8, 0.7]),
+        boxes=boxes,
+        areas=masks.sum((1, 2)),
+        mask_confidence=np.ones(3),
+        mask_uncertainty=np.zeros(3),
+        rles=encode_rle(masks),
+        mc=mc,
+        depth=DepthEvidence(*(np.zeros(3) for _ in range(4))),
+        width=60,
+        height=50,
+    )
+    col = {name: f[:, i] for i, name in enumerate(FEATURES)}
+    assert np.allclose(col["overlap_mask_iou"], [0.5, 0.5, 0])
+    assert np.allclose(col["overlap_mask_iou_higher"], [0, 0.5, 0])  # only the half is below
+    assert np.allclose(col["overlap_box_iou"], [0.5, 0.5, 0])
+
+
+def _tray_with_box() -> tuple[np.ndarray, np.ndarray]:
+    """A 1.0 m tray floor with a 0.9 m box top at rows/cols 10-29; the box's mask."""
+    depth = np.full((40, 40), 1.0, np.float32)
+    depth[10:30, 10:30] = 0.9
+    box = np.zeros((40, 40), bool)
+    box[10:30, 10:30] = True
+    return depth, box
+
+
+def test_depth_evidence_tells_an_object_from_part_of_one_and_from_two() -> None:
+    depth, box = _tray_with_box()
+    part = np.zeros_like(box)
+    part[14:26, 14:26] = True  # the middle of the box top: its outline follows no step
+    spill = box.copy()
+    spill[10:30, 30:38] = True  # the box and the floor beside it
+    e = depth_evidence([(box, depth), (part, depth), (spill, depth)], 0.1, 5.0)
+    assert e.outline_step[0] > 0.01 and e.inside_step[0] == 0.0
+    assert e.outline_step[1] == 0.0
+    assert e.spread[0] == 0.0 and e.spread[2] > 0.05  # two depths in one mask
+    assert np.allclose(e.invalid_share, 0.0)
+
+
+def test_depth_evidence_counts_holes_and_no_depth() -> None:
+    depth, box = _tray_with_box()
+    depth[10:20, 10:30] = np.nan  # half of the box top returned nothing
+    depth[35:, :] = 0.0  # below the range: invalid too
+    floor = np.zeros_like(box)
+    floor[35:, :] = True
+    empty = np.zeros((0, 0), bool)
+    e = depth_evidence(
+        [(box, depth), (floor, depth), (empty, np.zeros((0, 3), np.float32))], 0.1, 5.0
+    )
+    assert np.allclose(e.invalid_share, [0.5, 1.0, 1.0])
+    assert np.isfinite(e.outline_step).all() and np.isfinite(e.inside_step).all()
+    # A hole is not a depth step: the box's valid half has steps only where the floor is.
+    assert e.inside_step[0] == 0.0
+    assert (e.spread[1:] == 0).all() and (e.outline_step[1:] == 0).all()
 
 
 def test_from_json_refuses_other_features() -> None:

@@ -23,7 +23,7 @@ import argparse
 import json
 import tempfile
 import time
-from collections.abc import Iterable, Iterator, Sequence
+from collections.abc import Callable, Iterable, Iterator, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -86,11 +86,9 @@ def run(args: argparse.Namespace) -> int:
     start = time.perf_counter()
     size = input_size(float_card)
     splits = [BinPickingDataset(d, size, limit=args.calibration_scenes) for d in args.calibration]
-    feeds = tqdm(
-        (feed for scenes in splits for feed in calibration_feeds(scenes)),
-        total=sum(len(scenes) for scenes in splits) * len(CONDITIONS),
-        desc="calibration",
-    )
+    # Counted in scenes: a scene whose depth the service would refuse gives fewer feeds.
+    bar = tqdm(total=sum(len(scenes) for scenes in splits), desc="calibration", unit="scene")
+    feeds = (feed for scenes in splits for feed in calibration_feeds(scenes, on_scene=bar.update))
     with tempfile.TemporaryDirectory() as tmp:
         graph = args.onnx
         if args.group_norm == "torch":
@@ -99,6 +97,7 @@ def run(args: argparse.Namespace) -> int:
         excluded = quantize(
             graph, args.out, feeds, args.method, tuple(args.float_nodes), metadata_from=args.onnx
         )
+    bar.close()
     card = quantized_card(
         float_card,
         args.out,
@@ -128,10 +127,15 @@ def input_size(card: dict[str, Any]) -> tuple[int, int]:
     return card["model"]["input_height"], card["model"]["input_width"]
 
 
-def calibration_feeds(scenes: BinPickingDataset) -> Iterator[dict[str, np.ndarray]]:
-    """The model's inputs for each of ``scenes``, once per input condition."""
+def calibration_feeds(
+    scenes: BinPickingDataset, on_scene: Callable[[int], object] | None = None
+) -> Iterator[dict[str, np.ndarray]]:
+    """The model's inputs for each of ``scenes``, once per input condition the service would
+    run it in; ``on_scene(1)`` is called as each scene is read (a progress bar's update)."""
     for i in range(len(scenes)):
         sample = scenes[i]
+        if on_scene is not None:
+            on_scene(1)
         for condition in CONDITIONS:
             has_rgb, has_depth = condition.presence
             if has_depth and not sample.depth_usable:  # the service would not send it either

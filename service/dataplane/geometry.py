@@ -27,6 +27,7 @@ from service.perception.calibration import (
     parse_intrinsics,
     parse_rigid_transform,
 )
+from service.perception.depth_evidence import DepthEvidence, depth_evidence
 from service.perception.geometry import (
     GeometryParams,
     ObjectGeometry,
@@ -177,6 +178,17 @@ def object_geometries(
         for mask, x0, y0, (h, w), step in crops
     ]
     return objects_geometry(items, calibration.intrinsics, params, calibration.camera_to_robot)
+
+
+def crops_depth_evidence(
+    crops: Sequence[Crop], depth: np.ndarray, params: GeometryParams
+) -> DepthEvidence:
+    """Each object's depth evidence for the risk model, on the samples its 3D uses."""
+    items = [
+        (mask, depth[y0 : y0 + h : step, x0 : x0 + w : step])
+        for mask, x0, y0, (h, w), step in crops
+    ]
+    return depth_evidence(items, params.depth_min_m, params.depth_max_m)
 
 
 def pick_order(objects: Sequence[ObjectResult], risk_band: float) -> list[int]:

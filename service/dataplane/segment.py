@@ -4,7 +4,8 @@ Runs in the inference thread pool: decode, sensor health and preprocessing per m
 by side; the upload letterboxed into the model input), the condition from health, one model call
 for every pass, the passes mapped back to the upload size through the same letterbox (padding
 removed, uniform scale; masks pasted once, directly at the upload resolution, and RLE-encoded),
-MC in fused mode, each object's pick-safety verdict, and the 3D stage (``geometry``): per object
+MC and the pick-risk evidence (the registered depth in each mask) in fused mode, each object's
+pick-safety verdict, and the 3D stage (``geometry``): per object
 centroid, extent and suction pick point from the registered depth, and the pick order.
 """
 
@@ -17,6 +18,7 @@ from service.dataplane.errors import UnusableInputError
 from service.dataplane.geometry import (
     NO_DEPTH,
     NO_INTRINSICS,
+    crops_depth_evidence,
     geometry_params,
     mask_crops,
     object_geometries,
@@ -111,21 +113,25 @@ def run_segment(
 
     with t("consistency"):
         mc = consistency(fused, uni) if fused_mode else None
+    gp = geometry_params(settings, info.preprocessing.depth_range, width, height)
+    crops = None  # the fused masks on the 3D stage's grid, pasted once for risk and 3D
     with t("risk"):
-        features = (
-            risk_features(
+        features = None
+        if mc is not None:
+            assert depth.registered is not None  # fused mode: depth passed its checks
+            crops = mask_crops(out.passes[Condition.FUSED], thr, letterbox, gp)
+            features = risk_features(
                 scores=fused.scores,
                 boxes=fused.boxes,
                 areas=fused.areas,
                 mask_confidence=fused.mask_confidence,
                 mask_uncertainty=fused.mask_uncertainty,
+                rles=fused.rles,
                 mc=mc,
+                depth=crops_depth_evidence(crops, depth.registered, gp),
                 width=width,
                 height=height,
             )
-            if mc is not None
-            else None
-        )
         risks = (
             risk_model.risk(features) if features is not None and risk_model is not None else None
         )
@@ -157,8 +163,8 @@ def run_segment(
         elif calibration is None:
             unavailable = NO_INTRINSICS
         else:
-            gp = geometry_params(settings, info.preprocessing.depth_range, width, height)
-            crops = mask_crops(out.passes[Condition.FUSED], thr, letterbox, gp)
+            if crops is None:
+                crops = mask_crops(out.passes[Condition.FUSED], thr, letterbox, gp)
             for o, g in zip(
                 objects,
                 object_geometries(crops, depth.registered, calibration, gp),

@@ -1,28 +1,31 @@
-"""Pick risk: the calibrated probability that a fused detection is bad, from what MC measures.
+"""Pick risk: the calibrated probability that a fused detection is bad, from what MC measures
+and what the depth shows.
 
 A detection is *bad* when its best mask IoU with any ground-truth object is below 0.5 (a pick on
 it would grasp the wrong thing or nothing). The risk model combines the evidence the service
-already computes for every fused object (confidence, box and mask MC per modality, how the two
-unimodal passes disagree, mask area and compactness, the image border, image-level S_m) in
-gradient-boosted trees, then maps their output through an isotonic calibration, so that a risk
-of 0.2 means about one in five such detections is bad. It is fitted by ``mmrnet fit-risk``
-(model_export/risk/) and shipped as JSON beside the ONNX: numbers, not pickled code. The same
-feature function serves fitting and serving. numpy only.
+computes for every fused object (confidence, box and mask MC per modality, how the two
+unimodal passes disagree, mask area and compactness, the image border, image-level S_m, other
+objects over it, and the registered depth in and along its mask) in gradient-boosted trees,
+then maps their output through an isotonic calibration, so that a risk of 0.2 means about one
+in five such detections is bad. It is fitted by ``mmrnet fit-risk`` (model_export/risk/) and
+shipped as JSON beside the ONNX: numbers, not pickled code. The same feature function serves
+fitting and serving. numpy (and pycocotools for the masks' overlaps).
 """
 
 from __future__ import annotations
 
 import json
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from service.perception.consistency import MCScores
+from service.perception.consistency import RLE, MCScores, box_iou, mask_iou
+from service.perception.depth_evidence import DepthEvidence
 
-FORMAT = "mmrnet-risk-1"
+FORMAT = "mmrnet-risk-2"
 FEATURES: tuple[str, ...] = (
     "score",
     "mask_confidence",  # mean mask probability inside the mask
@@ -42,6 +45,15 @@ FEATURES: tuple[str, ...] = (
     "image_mc_mask_rgb",  # S_m: how well each modality agrees with the fused output overall
     "image_mc_mask_depth",
     "objects_in_image",
+    # Another fused object over this one: a duplicate, or one of two halves of an object.
+    "overlap_mask_iou",  # best mask IoU with another fused object
+    "overlap_mask_iou_higher",  # ... with one that scored higher
+    "overlap_box_iou",
+    # The registered depth in and along the mask (service/perception/depth_evidence.py).
+    "depth_invalid_share",
+    "depth_spread",
+    "depth_outline_step",
+    "depth_inside_step",
 )
 BORDER_PX = 2.0
 TREE_ARRAYS = ("feature", "threshold", "left", "right", "value")
@@ -54,15 +66,17 @@ def risk_features(
     areas: np.ndarray,
     mask_confidence: np.ndarray,
     mask_uncertainty: np.ndarray,
+    rles: Sequence[RLE],
     mc: MCScores,
+    depth: DepthEvidence,
     width: int,
     height: int,
 ) -> np.ndarray:
     """The ``FEATURES`` of every fused object, float64 [N, len(FEATURES)].
 
-    ``boxes`` xyxy and ``areas`` (mask pixels) at the upload size ``width`` x ``height``; the
-    mask head's confidence and uncertainty per object; ``mc`` the MC scores of these objects
-    (both modalities).
+    ``boxes`` xyxy, ``areas`` (mask pixels) and ``rles`` at the upload size ``width`` x
+    ``height``; the mask head's confidence and uncertainty per object; ``mc`` the MC scores of
+    these objects (both modalities); ``depth`` the registered depth's evidence on their masks.
     """
     n = len(scores)
     boxes = np.asarray(boxes, np.float64).reshape(n, 4)
@@ -77,6 +91,8 @@ def risk_features(
         | (boxes[:, 3] >= height - BORDER_PX)
     )
     box, mask = mc.box, mc.mask
+    mask_overlap = _others(mask_iou(rles, rles))
+    higher = np.asarray(scores)[None, :] > np.asarray(scores)[:, None]  # [k, j]: j above k
 
     def image_value(v: float | None) -> np.ndarray:
         return np.full(n, 0.0 if v is None else v)
@@ -100,10 +116,24 @@ def risk_features(
         "image_mc_mask_rgb": image_value(mask.modality_mc.get("rgb")),
         "image_mc_mask_depth": image_value(mask.modality_mc.get("depth")),
         "objects_in_image": np.full(n, float(n)),
+        "overlap_mask_iou": mask_overlap.max(axis=1, initial=0.0),
+        "overlap_mask_iou_higher": np.where(higher, mask_overlap, 0.0).max(axis=1, initial=0.0),
+        "overlap_box_iou": _others(box_iou(boxes, boxes)).max(axis=1, initial=0.0),
+        "depth_invalid_share": depth.invalid_share,
+        "depth_spread": depth.spread,
+        "depth_outline_step": depth.outline_step,
+        "depth_inside_step": depth.inside_step,
     }
     if not n:
         return np.zeros((0, len(FEATURES)))
     return np.stack([np.asarray(columns[f], np.float64) for f in FEATURES], axis=1)
+
+
+def _others(iou: np.ndarray) -> np.ndarray:
+    """An [N, N] IoU matrix of a set with itself, each object's IoU with itself zeroed."""
+    iou = np.array(iou, np.float64)
+    np.fill_diagonal(iou, 0.0)
+    return iou
 
 
 @dataclass(frozen=True)
