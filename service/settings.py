@@ -45,7 +45,7 @@ class Settings(BaseSettings):
     # paper's rule; "risk" by its calibrated pick risk against the operating point fitted with
     # the model (its <model>.risk.json). Model 0.4.0's risk beats confidence on test-novel
     # (AUROC +0.024) but at its operating point blocks more good picks than the MC rule on
-    # test (43% against 30%): opt-in until it wins on both; docs/api.md has the figures.
+    # test (43% against 31%): opt-in until it wins on both; docs/api.md has the figures.
     safety_policy: Literal["risk", "mc"] = "mc"
     # The risk model; None = beside the ONNX model as <model stem>.risk.json.
     risk_path: Path | None = None
