@@ -5,8 +5,8 @@ by side; the upload letterboxed into the model input), the condition from health
 for every pass, the passes mapped back to the upload size through the same letterbox (padding
 removed, uniform scale; masks pasted once, directly at the upload resolution, and RLE-encoded),
 MC and the pick-risk evidence (the registered depth in each mask) in fused mode, each object's
-pick-safety verdict, and the 3D stage (``geometry``): per object
-centroid, extent and suction pick point from the registered depth, and the pick order.
+pick-safety verdict, and the 3D stage (``geometry``): per object centroid, extent and suction
+pick point from the registered depth, and the pick order.
 """
 
 from __future__ import annotations
