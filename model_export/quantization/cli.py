@@ -23,14 +23,14 @@ import argparse
 import json
 import tempfile
 import time
-from collections.abc import Callable, Iterable, Iterator, Sequence
+from collections.abc import Iterable, Iterator, Sequence
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from model_export.card import write_card
-from model_export.data.dataset import BinPickingDataset
+from model_export.data.dataset import BinPickingDataset, Sample
 from service.contract import CONDITIONS
 from service.inference.provenance import file_sha256
 from service.inference.session import DEPTH_INPUT, PRESENCE_INPUT, RGB_INPUT
@@ -87,8 +87,13 @@ def run(args: argparse.Namespace) -> int:
     size = input_size(float_card)
     splits = [BinPickingDataset(d, size, limit=args.calibration_scenes) for d in args.calibration]
     # Counted in scenes: a scene whose depth the service would refuse gives fewer feeds.
-    bar = tqdm(total=sum(len(scenes) for scenes in splits), desc="calibration", unit="scene")
-    feeds = (feed for scenes in splits for feed in calibration_feeds(scenes, on_scene=bar.update))
+    samples = tqdm(
+        (scenes[i] for scenes in splits for i in range(len(scenes))),
+        total=sum(len(scenes) for scenes in splits),
+        desc="calibration",
+        unit="scene",
+    )
+    feeds = (feed for sample in samples for feed in sample_feeds(sample))
     with tempfile.TemporaryDirectory() as tmp:
         graph = args.onnx
         if args.group_norm == "torch":
@@ -97,7 +102,7 @@ def run(args: argparse.Namespace) -> int:
         excluded = quantize(
             graph, args.out, feeds, args.method, tuple(args.float_nodes), metadata_from=args.onnx
         )
-    bar.close()
+    samples.close()
     card = quantized_card(
         float_card,
         args.out,
@@ -127,24 +132,24 @@ def input_size(card: dict[str, Any]) -> tuple[int, int]:
     return card["model"]["input_height"], card["model"]["input_width"]
 
 
-def calibration_feeds(
-    scenes: BinPickingDataset, on_scene: Callable[[int], object] | None = None
-) -> Iterator[dict[str, np.ndarray]]:
+def calibration_feeds(scenes: BinPickingDataset) -> Iterator[dict[str, np.ndarray]]:
     """The model's inputs for each of ``scenes``, once per input condition the service would
-    run it in; ``on_scene(1)`` is called as each scene is read (a progress bar's update)."""
+    run it in."""
     for i in range(len(scenes)):
-        sample = scenes[i]
-        if on_scene is not None:
-            on_scene(1)
-        for condition in CONDITIONS:
-            has_rgb, has_depth = condition.presence
-            if has_depth and not sample.depth_usable:  # the service would not send it either
-                continue
-            yield {
-                RGB_INPUT: (sample.rgb if has_rgb else np.zeros_like(sample.rgb))[None],
-                DEPTH_INPUT: (sample.depth if has_depth else np.zeros_like(sample.depth))[None],
-                PRESENCE_INPUT: np.asarray(condition.presence, np.float32),
-            }
+        yield from sample_feeds(scenes[i])
+
+
+def sample_feeds(sample: Sample) -> Iterator[dict[str, np.ndarray]]:
+    """The model's inputs for one scene, once per input condition the service would run it in."""
+    for condition in CONDITIONS:
+        has_rgb, has_depth = condition.presence
+        if has_depth and not sample.depth_usable:  # the service would not send it either
+            continue
+        yield {
+            RGB_INPUT: (sample.rgb if has_rgb else np.zeros_like(sample.rgb))[None],
+            DEPTH_INPUT: (sample.depth if has_depth else np.zeros_like(sample.depth))[None],
+            PRESENCE_INPUT: np.asarray(condition.presence, np.float32),
+        }
 
 
 def export_torch_group_norm(onnx_path: Path, card: dict[str, Any], out: Path) -> None:

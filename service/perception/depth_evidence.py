@@ -32,11 +32,6 @@ class DepthEvidence:
     outline_step: np.ndarray  # median relative depth step at the mask's outline
     inside_step: np.ndarray  # ... and inside the mask
 
-    @classmethod
-    def empty(cls) -> DepthEvidence:
-        z = np.zeros(0)
-        return cls(z, z, z, z)
-
 
 def relative_steps(depth: np.ndarray, invalid: np.ndarray, fill: float) -> np.ndarray:
     """Depth gradient magnitude over ``fill`` (Sobel, per sample) of ``depth`` with its
@@ -54,8 +49,6 @@ def depth_evidence(
     [h, w]) and the depth at the same samples (float32 metres, NaN or out of
     ``[depth_min_m, depth_max_m]``: invalid). A mask with no valid depth gets invalid share 1
     and zeros."""
-    if not items:
-        return DepthEvidence.empty()
     out = np.zeros((len(items), 4))
     for k, (mask, depth) in enumerate(items):
         n = int(np.count_nonzero(mask))
