@@ -158,3 +158,94 @@ def test_eval_writes_report_and_updates_the_card(trained: dict[str, Path]) -> No
     assert evaluated["evaluation"]["splits"]["train"]["num_scenes"] == 4
     assert evaluated["evaluation"]["model_sha256"] == evaluated["sha256"]
     assert "## Evaluation" in card.with_suffix(".md").read_text()
+
+
+@pytest.fixture(scope="module")
+def with_head(trained: dict[str, Path]) -> dict[str, Path]:
+    """The tiny detector with a predicted-IoU head fitted on its detections, exported."""
+    run = trained["root"] / "predicted-iou"
+    args = ["--weights", str(trained["run"] / "last.pt"), "--data", str(trained["data"])]
+    args += ["--val", str(trained["data"]), "--val-scenes", "4", "--out", str(run)]
+    assert main(["train-predicted-iou", *args, "--steps", "40", "--lr", "3e-3"]) == 0
+    onnx = trained["root"] / "with-head.onnx"
+    assert main(["export", "--checkpoint", str(run / "last.pt"), "--out", str(onnx)]) == 0
+    return {"run": run, "onnx": onnx}
+
+
+def test_the_predicted_iou_head_learns_and_leaves_the_detector_as_it_was(
+    trained: dict[str, Path], with_head: dict[str, Path]
+) -> None:
+    losses = [
+        json.loads(line)["loss"]
+        for line in (with_head["run"] / "metrics.jsonl").read_text().splitlines()
+    ]
+    assert np.mean(losses[-10:]) < np.mean(losses[:5])
+    detector, _ = load_checkpoint(trained["run"] / "last.pt")
+    model, meta = load_checkpoint(with_head["run"] / "last.pt")
+    assert model.predicted_iou_head is not None
+    head = {k for k in model.state_dict() if k.startswith("predicted_iou_head.")}
+    assert head
+    for key, value in detector.state_dict().items():
+        assert torch.equal(model.state_dict()[key], value), key
+    # The card lists the detector's segment, then the head's (which adds no detector steps).
+    segments = meta["segments"]
+    assert [s.get("trains") for s in segments] == [None, "predicted_iou_head"]
+    assert segments[-1]["validation"]["detections"] > 0
+    card = json.loads(with_head["onnx"].with_suffix(".json").read_text())
+    assert card["training"]["steps"] == segments[0]["steps"]
+
+
+def test_the_exported_predicted_iou_matches_eager_torch(
+    trained: dict[str, Path], with_head: dict[str, Path]
+) -> None:
+    model, _ = load_checkpoint(with_head["run"] / "last.pt")
+    model.roi_heads.score_thresh = PARITY_THRESHOLD
+    eager = TorchPredictor(model)
+    path = trained["root"] / "with-head-parity.onnx"
+    export_onnx(model, path, ("fused", "rgb", "depth"), "parity", "0")
+    onnx = OnnxPredictor(path)
+    assert onnx.model.has_predicted_iou
+    dataset = BinPickingDataset(trained["data"], (96, 128))
+    compared = 0
+    for i in range(len(dataset)):
+        s = dataset[i]
+        presence = presence_of(Condition.FUSED)
+        a, b = eager(s.rgb, s.depth, presence), onnx(s.rgb, s.depth, presence)
+        for condition in CONDITIONS:
+            x, y = a.passes[condition], b.passes[condition]
+            keep_x, keep_y = x.scores > MARGIN, y.scores > MARGIN
+            assert keep_x.sum() == keep_y.sum()
+            assert x.predicted_iou is not None and y.predicted_iou is not None
+            assert ((y.predicted_iou >= 0) & (y.predicted_iou <= 1)).all()
+            np.testing.assert_allclose(x.predicted_iou[keep_x], y.predicted_iou[keep_y], atol=5e-3)
+            compared += int(keep_x.sum())
+    assert compared > 0
+
+
+def test_the_predicted_iou_of_an_image_without_detections_is_empty(
+    trained: dict[str, Path], with_head: dict[str, Path]
+) -> None:
+    model, _ = load_checkpoint(with_head["run"] / "last.pt")
+    model.roi_heads.score_thresh = 1.01  # nothing can pass: the head sees an empty batch
+    path = trained["root"] / "with-head-empty.onnx"
+    export_onnx(model, path, ("fused", "rgb", "depth"), "empty", "0")
+    out = OnnxPredictor(path)(
+        np.zeros((3, 96, 128), np.float32),
+        np.zeros((1, 96, 128), np.float32),
+        np.ones(2, np.float32),
+    )
+    for det in out.passes.values():
+        assert det.predicted_iou is not None and det.predicted_iou.shape == (0,)
+
+
+def test_training_on_from_a_model_with_a_head_drops_the_stale_head(
+    trained: dict[str, Path], with_head: dict[str, Path], capsys: pytest.CaptureFixture[str]
+) -> None:
+    run = trained["root"] / "after-head"
+    args = ["--data", str(trained["data"]), "--out", str(run), "--profile", "tiny"]
+    args += ["--size", SIZE, "--steps", "1", "--init-from", str(with_head["run"] / "last.pt")]
+    assert main(["train", *args]) == 0
+    assert "predicted-IoU head is dropped" in capsys.readouterr().out
+    model, meta = load_checkpoint(run / "last.pt")
+    assert model.predicted_iou_head is None
+    assert [s.get("trains") for s in meta["segments"]] == [None, "predicted_iou_head", None]
