@@ -21,6 +21,7 @@ from typing import Any
 
 import numpy as np
 import torch
+from sklearn.metrics import roc_auc_score
 from torch.nn import functional as F
 
 from model_export.card import dataset_info, hardware_description
@@ -155,7 +156,6 @@ class HeadTrainer:
     def validate(self) -> dict[str, Any]:
         """On the fused pass over ``val``: how well the predicted IoU finds bad detections
         (AUROC, beside the score's) and how close it comes to the true IoU."""
-        from sklearn.metrics import roc_auc_score
         from tqdm import tqdm
 
         assert self.s.val is not None
