@@ -62,7 +62,7 @@ SEGMENTS = """\
 |---|---|---|---|---|---|---|---|
 {rows}
 
-Total: {steps} detector steps in {hours:.2f} h."""
+Total: {steps} steps in {hours:.2f} h."""
 SEGMENT_ROW = (
     "| {index} | {steps} | {batch_size} | {peak_lr} | {data} (seed {data_seed}) | {hours:.2f} h "
     "| {hardware} | `{command}` |"
@@ -182,7 +182,7 @@ def model_card(
             "command": run_info.get("command"),
             "data": run_info.get("data", {}),
             "train_scenes": run_info.get("train_scenes"),
-            "steps": detector_steps(segments),
+            "steps": sum(s.get("steps") or 0 for s in segments),
             "batch_size": settings.get("batch_size"),
             "seed": settings.get("seed"),
             "wall_time_s": sum(s.get("wall_time_s") or 0 for s in segments),
@@ -192,11 +192,6 @@ def model_card(
         },
         "evaluation": {},
     }
-
-
-def detector_steps(segments: list[dict[str, Any]]) -> int:
-    """The detector's training steps: a segment that fits only a head (``trains``) adds none."""
-    return sum(s.get("steps") or 0 for s in segments if "trains" not in s)
 
 
 def card_segments(card: dict[str, Any]) -> list[dict[str, Any]]:
@@ -371,7 +366,7 @@ def _segments_md(segments: list[dict[str, Any]]) -> str:
         )
         for i, s in enumerate(segments, 1)
     )
-    steps = detector_steps(segments)
+    steps = sum(s.get("steps") or 0 for s in segments)
     hours = sum(s.get("wall_time_s") or 0 for s in segments) / 3600
     return SEGMENTS.format(rows=rows, steps=steps, hours=hours)
 

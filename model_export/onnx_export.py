@@ -18,14 +18,7 @@ from model_export.conditions import condition_of
 from model_export.data.dataset import BinPickingDataset
 from model_export.evaluation import presence_of
 from model_export.predict import OnnxPredictor, TorchPredictor
-from service.contract import (
-    CONDITIONS,
-    GATE_OUTPUT,
-    INPUT_NAMES,
-    PREDICTED_IOU,
-    Condition,
-    output_names,
-)
+from service.contract import CONDITIONS, GATE_OUTPUT, INPUT_NAMES, Condition, output_names
 from service.perception.preprocess import METADATA_KEY, PreprocessParams
 
 if TYPE_CHECKING:
@@ -59,8 +52,6 @@ def export_graph(model: MMRNet, conditions: Sequence[Condition]) -> torch.nn.Mod
             outputs: list[torch.Tensor] = []
             for d in detections.values():
                 outputs += [d["boxes"], d["scores"], d["masks"][:, 0]]
-                if PREDICTED_IOU in d:
-                    outputs.append(d[PREDICTED_IOU])
             if gate_map is not None:
                 outputs.append(gate_map)
             return tuple(outputs)
@@ -69,9 +60,8 @@ def export_graph(model: MMRNet, conditions: Sequence[Condition]) -> torch.nn.Mod
 
 
 def graph_outputs(model: MMRNet, conditions: Sequence[Condition]) -> list[str]:
-    """The graph's output names: each condition's pass (with its predicted IoU where the model
-    has the head), then the gate map of a gated model."""
-    names = list(output_names(tuple(conditions), model.predicted_iou_head is not None))
+    """The graph's output names: each condition's pass, then the gate map of a gated model."""
+    names = list(output_names(tuple(conditions)))
     if model.config.variant == "gated":
         names.append(GATE_OUTPUT)
     return names
@@ -96,7 +86,7 @@ def export_onnx(
     counts = {
         n: f"n_{condition.onnx_prefix}"
         for condition in conditions
-        for n in output_names((condition,), model.predicted_iou_head is not None)
+        for n in output_names((condition,))
     }
     out.parent.mkdir(parents=True, exist_ok=True)
     torch.onnx.export(
@@ -135,13 +125,7 @@ def verify_parity(model: MMRNet, onnx_path: Path, data: Path, scenes: int) -> di
     c = model.config
     eager, onnx = TorchPredictor(model), OnnxPredictor(onnx_path)
     dataset = BinPickingDataset(data, (c.input_height, c.input_width), limit=scenes)
-    worst = {
-        "boxes_px": 0.0,
-        "scores": 0.0,
-        "masks": 0.0,
-        PREDICTED_IOU: 0.0,
-        "count_mismatches": 0,
-    }
+    worst = {"boxes_px": 0.0, "scores": 0.0, "masks": 0.0, "count_mismatches": 0}
     for i in range(len(dataset)):
         sample = dataset[i]
         for condition in CONDITIONS:
@@ -158,9 +142,6 @@ def verify_parity(model: MMRNet, onnx_path: Path, data: Path, scenes: int) -> di
                         ("boxes_px", det.boxes, other.boxes),
                         ("scores", det.scores, other.scores),
                         ("masks", det.masks, other.masks),
-                        (PREDICTED_IOU, det.predicted_iou, other.predicted_iou),
                     ):
-                        if x is None or y is None:
-                            continue
                         worst[field] = max(worst[field], float(np.abs(x - y).max()))
     return {"scenes": len(dataset), "data": str(data), "max_abs_diff": worst}

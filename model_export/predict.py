@@ -15,7 +15,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from model_export.conditions import condition_of
-from service.contract import CONDITIONS, PREDICTED_IOU, Condition
+from service.contract import CONDITIONS, Condition
 from service.inference.session import ModelOutput, OnnxModel, PassOutput
 
 if TYPE_CHECKING:  # torch: not imported to run an ONNX file
@@ -43,12 +43,7 @@ class TorchPredictor:
                 features, pres, tuple(rgb.shape[-2:]), self.conditions
             )
         out = {
-            c: PassOutput(
-                d["boxes"].numpy(),
-                d["scores"].numpy(),
-                d["masks"][:, 0].numpy(),
-                d[PREDICTED_IOU].numpy() if PREDICTED_IOU in d else None,
-            )
+            c: PassOutput(d["boxes"].numpy(), d["scores"].numpy(), d["masks"][:, 0].numpy())
             for c, d in detections.items()
         }
         return ModelOutput(out, gate_map.numpy() if gate_map is not None else None)

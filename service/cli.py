@@ -21,10 +21,6 @@ COMMANDS: dict[str, tuple[str, str]] = {
         "convert a MetaGraspNet simulated scene folder to this project's dataset layout",
     ),
     "train": ("model_export.train", "train an MMRNet variant"),
-    "train-predicted-iou": (
-        "model_export.train_predicted_iou",
-        "fit a trained detector's predicted-IoU head on its own detections",
-    ),
     "export": ("model_export.export", "export a trained checkpoint to ONNX with its model card"),
     "eval": ("model_export.evaluate", "evaluate a model: COCO AP per condition and MC scores"),
     "study": ("model_export.study", "reproduce the paper's study on the simulated data"),

@@ -86,9 +86,6 @@ _ONNX_PREFIX = {Condition.FUSED: "fused", Condition.RGB_ONLY: "rgb", Condition.D
 INPUT_NAMES: tuple[str, ...] = ("rgb", "depth", "presence")
 # Per condition: boxes [N, 4] xyxy model pixels, scores [N], masks [N, M, M] box-frame.
 PASS_TENSORS: tuple[str, ...] = ("boxes", "scores", "masks")
-# Per condition, after its masks, in models with a predicted-IoU head only: predicted_iou [N],
-# the model's estimate of each mask's IoU with the object (0-1).
-PREDICTED_IOU = "predicted_iou"
 # The fused pass's gate weights [2, h, w] at stride 8, in gated models only.
 GATE_OUTPUT = "gate_weights"
 
@@ -98,10 +95,6 @@ def output_name(condition: Condition, tensor: str) -> str:
     return f"{condition.onnx_prefix}_{tensor}"
 
 
-def output_names(
-    conditions: tuple[Condition, ...] = CONDITIONS, predicted_iou: bool = False
-) -> tuple[str, ...]:
-    """The pass outputs of a graph that runs ``conditions``, in graph order; ``predicted_iou``:
-    the graph has a predicted-IoU head."""
-    tensors = (*PASS_TENSORS, PREDICTED_IOU) if predicted_iou else PASS_TENSORS
-    return tuple(output_name(c, t) for c in conditions for t in tensors)
+def output_names(conditions: tuple[Condition, ...] = CONDITIONS) -> tuple[str, ...]:
+    """The pass outputs of a graph that runs ``conditions``, in graph order."""
+    return tuple(output_name(c, t) for c in conditions for t in PASS_TENSORS)

@@ -49,7 +49,7 @@ def test_the_card_records_and_renders_every_segment(tmp_path: Path) -> None:
     segments = md.split("## Training segments")[1].split("##")[0]
     assert "| 1 | 4000 | 2 | 0.0003 | data/train (seed 0) | 1.00 h | CPU, 2 threads |" in segments
     assert "| 2 | 2000 | 8 | 0.0006 | data/train (seed 1) | 0.17 h | H100 |" in segments
-    assert "Total: 6000 detector steps in 1.17 h." in segments
+    assert "Total: 6000 steps in 1.17 h." in segments
     assert "Not evaluated yet." in md
 
 

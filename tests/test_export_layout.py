@@ -26,7 +26,6 @@ OTHERS = (
 # Command modules -> the torch-side modules their run() imports.
 COMMAND_LAZIES = {
     "model_export.train": {"model_export.training.loop"},
-    "model_export.train_predicted_iou": {"model_export.training.predicted_iou"},
     "model_export.export": {"model_export.checkpoint.load", "model_export.weights"},
     "model_export.evaluate": {"model_export.checkpoint.load"},
     "model_export.study.cli": {"model_export.study.evaluation", "model_export.study.runs"},

@@ -114,8 +114,6 @@ def test_features_from_mc() -> None:
     assert np.allclose(col["overlap_mask_iou"], 0) and np.allclose(col["overlap_box_iou"], 0)
     assert np.allclose(col["depth_invalid_share"], [0.1, 0.2])
     assert np.allclose(col["depth_inside_step"], [0.4, 0.8])
-    # A model without a predicted-IoU head gives no such column: NaN, which no fit reads.
-    assert np.isnan(col["predicted_iou"]).all()
 
 
 def test_overlap_features_see_a_duplicate_below_a_higher_score() -> None:
@@ -188,35 +186,6 @@ def test_from_json_refuses_other_features() -> None:
     data["features"] = data["features"][::-1]
     with pytest.raises(ValueError, match="features"):
         RiskModel.from_json(data)
-
-
-def test_a_model_without_predicted_iou_is_fitted_and_served_without_it() -> None:
-    x, bad, groups = _synthetic(800, 4)
-    column = FEATURES.index("predicted_iou")
-    x[:, column] = np.nan
-    model = fit_risk(x, bad, groups, catch=0.9, seed=0, meta={})[0]
-    assert model.features == tuple(f for f in FEATURES if f != "predicted_iou")
-    served = RiskModel.from_json(json.loads(json.dumps(model.to_json())))
-    risk = served.risk(x)
-    assert np.isfinite(risk).all()
-    # Columns are read by name: the one it was not fitted on may hold anything.
-    other = x.copy()
-    other[:, column] = 7.0
-    assert np.array_equal(served.risk(other), risk)
-    # A feature the model gives for some detections only is an error, not a silent NaN.
-    x[: len(x) // 2, column] = 0.5
-    with pytest.raises(ValueError, match="some detections only"):
-        fit_risk(x, bad, groups, catch=0.9, seed=0, meta={})
-
-
-def test_the_predicted_iou_is_read_where_the_model_gives_it() -> None:
-    x, bad, groups = _synthetic(1600, 5)
-    rng = np.random.default_rng(5)
-    iou = np.where(bad, 0.4, 0.7) + 0.1 * rng.standard_normal(len(bad))
-    x[:, FEATURES.index("predicted_iou")] = iou
-    model = fit_risk(x, bad, groups, catch=0.9, seed=0, meta={})[0]
-    assert model.features == FEATURES
-    assert auroc(bad, model.risk(x)) > auroc(bad, -iou)
 
 
 def test_mask_quality_of_box_frame_probabilities() -> None:

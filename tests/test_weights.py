@@ -68,8 +68,7 @@ def test_weights_recovered_from_the_bundled_onnx_reproduce_it(one_thread, tmp_pa
 
     state, config, metadata = load_init_weights(BUNDLED)
     card = json.loads(BUNDLED.with_suffix(".json").read_text())
-    # Through ModelConfig: fields added since (their defaults) may be absent on either side.
-    assert ModelConfig(**config).to_dict() == ModelConfig(**card["model"]).to_dict()
+    assert config == ModelConfig(**card["model"]).to_dict()
     assert "recovered" in metadata["source"]
     assert sum(seg["steps"] for seg in metadata["segments"]) == card["training"]["steps"]
     # The initializers that kept their torch names come back bit for bit.
@@ -132,7 +131,6 @@ def test_committed_weights_reproduce_the_bundled_model(tmp_path: Path) -> None:
     bit, and both name the same training segments."""
     from arch_fixture import run_onnx
 
-    from model_export.card import detector_steps
     from model_export.export import export_onnx
     from model_export.model import ModelConfig, build_model
     from service.contract import CONDITIONS
@@ -140,11 +138,10 @@ def test_committed_weights_reproduce_the_bundled_model(tmp_path: Path) -> None:
     assert WEIGHTS.stat().st_size <= 30 * 2**20
     state, config, metadata = load_weights(WEIGHTS)
     card = json.loads(BUNDLED.with_suffix(".json").read_text())
-    # Through ModelConfig: fields added since (their defaults) may be absent on either side.
-    assert ModelConfig(**config).to_dict() == ModelConfig(**card["model"]).to_dict()
+    assert config == ModelConfig(**card["model"]).to_dict()
     assert metadata["onnx_sha256"] == hashlib.sha256(BUNDLED.read_bytes()).hexdigest()
     assert metadata["segments"] == card["training"]["segments"]
-    assert detector_steps(metadata["segments"]) == card["training"]["steps"]
+    assert sum(s["steps"] for s in metadata["segments"]) == card["training"]["steps"]
     model = build_model(ModelConfig(**config)).eval()
     model.load_state_dict(state)  # strict: every key, every shape
     path = tmp_path / "reexported.onnx"

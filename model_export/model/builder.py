@@ -22,7 +22,6 @@ from model_export.model.config import ModelConfig
 from model_export.model.fusion import FUSIONS, Fusion
 from model_export.model.mmrnet import MMRNet
 from model_export.model.norm import group_norm
-from model_export.model.predicted_iou import PredictedIoUHead
 from model_export.model.roi_pool import GatherMergedRoIAlign
 
 # Fixed presets: torchvision's Mask R-CNN defaults except where a comment says otherwise.
@@ -44,7 +43,6 @@ def build_model(config: ModelConfig | None = None) -> MMRNet:
         build_fpn(config, fusion.out_channels),
         build_rpn(config),
         build_roi_heads(config),
-        build_predicted_iou_head(config),
         config=config,
     )
 
@@ -114,8 +112,3 @@ def build_roi_heads(config: ModelConfig) -> RoIHeads:
         mask_head=MaskRCNNHeads(c.fpn_channels, [c.fpn_channels] * c.mask_head_layers, 1),
         mask_predictor=MaskRCNNPredictor(c.fpn_channels, c.fpn_channels, c.num_classes),
     )
-
-
-def build_predicted_iou_head(config: ModelConfig) -> PredictedIoUHead | None:
-    """The predicted-IoU head on the mask RoIs' features, where the config has one."""
-    return PredictedIoUHead(config.fpn_channels) if config.predicted_iou_head else None

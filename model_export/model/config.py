@@ -36,9 +36,6 @@ class ModelConfig:
     roi_batch_per_image: int = 128
     score_threshold: float = 0.3
     detections_per_image: int = 50
-    # A predicted-IoU head (predicted_iou.py), fitted after the detector; models trained
-    # before it have none, so their checkpoints load unchanged.
-    predicted_iou_head: bool = False
     extra: dict[str, Any] = field(default_factory=dict)
 
     def __post_init__(self) -> None:

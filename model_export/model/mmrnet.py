@@ -4,8 +4,7 @@ Like torchvision's ``GeneralizedRCNN``, ``MMRNet`` only wires parts it is given:
 (``builder.py``) holds the presets and makes the parts. The forward pass is split so that the
 three passes of an MC-scored request (one per ``Condition``) share one computation of each
 backbone: ``extract`` runs the backbones, ``fuse`` applies a modality presence and fuses,
-``heads`` runs the FPN, RPN and RoI heads on a batch (and, at inference, the predicted-IoU
-head where the model has one: ``predicted_iou.py``). ``forward`` is one pass (training);
+``heads`` runs the FPN, RPN and RoI heads on a batch. ``forward`` is one pass (training);
 ``detect_passes`` is the MC-scored call, the passes' heads run as one batch. The tensor
 bookkeeping between the parts is pure functions below the class.
 """
@@ -25,8 +24,7 @@ from torchvision.ops import FeaturePyramidNetwork
 from model_export.model.backbone import Features
 from model_export.model.config import ModelConfig
 from model_export.model.fusion import Fusion, GateWeights
-from model_export.model.predicted_iou import PredictedIoUHead
-from service.contract import CONDITIONS, MODALITIES, PREDICTED_IOU, Condition, Modality
+from service.contract import CONDITIONS, MODALITIES, Condition, Modality
 
 Detections = list[dict[str, torch.Tensor]]
 
@@ -50,7 +48,6 @@ class MMRNet(nn.Module):
         fpn: FeaturePyramidNetwork,
         rpn: RegionProposalNetwork,
         roi_heads: RoIHeads,
-        predicted_iou_head: PredictedIoUHead | None = None,
         *,
         config: ModelConfig,
     ) -> None:
@@ -65,7 +62,6 @@ class MMRNet(nn.Module):
         self.fpn = fpn
         self.rpn = rpn
         self.roi_heads = roi_heads
-        self.predicted_iou_head = predicted_iou_head
         # The columns of a presence [B, 2] (contract order) that belong to the backbones.
         self.presence_columns = presence_columns(backbones)
 
@@ -112,40 +108,14 @@ class MMRNet(nn.Module):
         """FPN -> RPN -> RoI heads on a batch of fused features: (detections, losses).
 
         Detection masks are box-frame probabilities [N, 1, 28, 28], not pasted into the image.
-        At inference a model with a predicted-IoU head adds ``PREDICTED_IOU`` [N] (0-1).
         """
-        pyramid, detections, losses = self.detect(fused, image_shape, targets)
-        if self.predicted_iou_head is not None and not self.training:
-            inputs = self.predicted_iou_inputs(pyramid, detections, image_shape)
-            logits = self.predicted_iou_head(*inputs)
-            for d, iou in zip(detections, per_image(logits.sigmoid(), detections), strict=True):
-                d[PREDICTED_IOU] = iou
-        return detections, losses
-
-    def detect(
-        self,
-        fused: Features,
-        image_shape: tuple[int, int],
-        targets: list[dict[str, torch.Tensor]] | None = None,
-    ) -> tuple[Features, Detections, dict[str, torch.Tensor]]:
-        """FPN -> RPN -> RoI heads: (the pyramid, detections, losses)."""
         pyramid = self.fpn(fused)
         anchor_ref = next(iter(pyramid.values()))
         batch = anchor_ref.shape[0]
         images = ImageList(anchor_ref.new_zeros((batch, 1, *image_shape)), [image_shape] * batch)
         proposals, rpn_losses = self.rpn(images, pyramid, targets)
         detections, roi_losses = self.roi_heads(pyramid, proposals, images.image_sizes, targets)
-        return pyramid, detections, {**rpn_losses, **roi_losses}
-
-    def predicted_iou_inputs(
-        self, pyramid: Features, detections: Detections, image_shape: tuple[int, int]
-    ) -> tuple[torch.Tensor, torch.Tensor]:
-        """What the predicted-IoU head reads for every detection of the batch, image after
-        image: the mask RoI pool's features at its box [N, C, 14, 14] and its mask [N, 1, M, M].
-        """
-        boxes = [d["boxes"] for d in detections]
-        pooled = self.roi_heads.mask_roi_pool(pyramid, boxes, [image_shape] * len(boxes))
-        return pooled, torch.cat([d["masks"] for d in detections])
+        return detections, {**rpn_losses, **roi_losses}
 
     def detect_passes(
         self,
@@ -218,12 +188,6 @@ def mask_absent(features: list[Features], present: torch.Tensor) -> list[Feature
 def stack_passes(fused_per_pass: list[Features]) -> Features:
     """The passes' fused features as one batch, pass after pass, for one run of the heads."""
     return OrderedDict((k, torch.cat([f[k] for f in fused_per_pass])) for k in fused_per_pass[0])
-
-
-def per_image(values: torch.Tensor, detections: Detections) -> list[torch.Tensor]:
-    """``values`` [N] of a batch's detections, image after image, split back per image."""
-    # shape[0], not len(): a traced graph keeps the counts dynamic (as torchvision's own split).
-    return list(values.split([d["boxes"].shape[0] for d in detections]))
 
 
 def gate_map(weights: GateWeights) -> torch.Tensor | None:

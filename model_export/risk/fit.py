@@ -25,16 +25,6 @@ def _trees(x: np.ndarray, y: np.ndarray, seed: int) -> GradientBoostingClassifie
     return GradientBoostingClassifier(random_state=seed, **TREES).fit(x, y)
 
 
-def available_features(x: np.ndarray) -> tuple[str, ...]:
-    """The ``FEATURES`` the model computed: a column that is NaN throughout is one the model
-    cannot give (its predicted IoU, without the head); a partly NaN one is an error."""
-    missing = np.isnan(x)
-    partial = [f for f, m in zip(FEATURES, missing.T, strict=True) if m.any() and not m.all()]
-    if partial:
-        raise ValueError(f"features missing for some detections only: {partial}")
-    return tuple(f for f, m in zip(FEATURES, missing.T, strict=True) if not m.all())
-
-
 def out_of_fold(x: np.ndarray, y: np.ndarray, groups: np.ndarray, seed: int) -> np.ndarray:
     """P(bad) of every row from trees that never saw its image."""
     oof = np.zeros(len(y))
@@ -89,8 +79,6 @@ def fit_risk(
     """
     if x.shape[1] != len(FEATURES):
         raise ValueError(f"expected {len(FEATURES)} features, got {x.shape[1]}")
-    features = available_features(x)
-    x = x[:, [FEATURES.index(f) for f in features]]
     y = bad.astype(int)
     oof = out_of_fold(x, y, groups, seed)
     iso = IsotonicRegression(y_min=0.0, y_max=1.0, out_of_bounds="clip").fit(oof, y)
@@ -98,7 +86,7 @@ def fit_risk(
     threshold = operating_point(oof_risk, y, catch)
     init, trees = export_trees(_trees(x, y, seed))
     model = RiskModel(
-        features=features,
+        features=FEATURES,
         init=init,
         learning_rate=TREES["learning_rate"],
         trees=trees,

@@ -32,8 +32,6 @@ from model_export.training.schedule import TrainSettings, cosine_lr
 from model_export.weights import load_init_weights
 from service.contract import CONDITIONS, Condition
 
-PREDICTED_IOU_HEAD = "predicted_iou_head."  # its parameters' prefix in a state dict
-
 
 def collate(
     samples: list[Sample],
@@ -332,12 +330,7 @@ class Trainer:
     def _init_weights(self, path: Path) -> None:
         """Warm-start from a checkpoint, a committed weights file or an exported ONNX."""
         state_dict, _, metadata = load_init_weights(path)
-        # A predicted-IoU head describes the detector it was fitted on, not the one this
-        # segment makes: dropped, to be refitted (`mmrnet train-predicted-iou`) afterwards.
-        head = [k for k in state_dict if k.startswith(PREDICTED_IOU_HEAD)]
-        if head:
-            print(f"{path}: its predicted-IoU head is dropped; refit it after this segment")
-        self.model.load_state_dict({k: v for k, v in state_dict.items() if k not in head})
+        self.model.load_state_dict(state_dict)
         self.prior_segments = list(metadata.get("segments", []))
         print(f"initialised from {path} ({len(self.prior_segments)} earlier segments)", flush=True)
 

@@ -33,8 +33,6 @@ class Detections:
     # mask head is) and the share of its support that is neither clearly in nor out.
     mask_confidence: np.ndarray  # float32 [N]
     mask_uncertainty: np.ndarray  # float32 [N]
-    # The model's estimate of each mask's IoU with its object; None without the head.
-    predicted_iou: np.ndarray | None = None
 
     def __len__(self) -> int:
         return len(self.scores)
@@ -56,15 +54,8 @@ def detections_at(pass_output: PassOutput, threshold: float, letterbox: Letterbo
     height, width = letterbox.height, letterbox.width
     rles, areas = masks_to_rles(raw_boxes, probs, height, width, letterbox.scale)
     confidence, uncertainty = mask_quality(probs)
-    predicted_iou = pass_output.predicted_iou
     return Detections(
-        boxes,
-        pass_output.scores[keep].astype(np.float32),
-        rles,
-        areas,
-        confidence,
-        uncertainty,
-        None if predicted_iou is None else predicted_iou[keep].astype(np.float32),
+        boxes, pass_output.scores[keep].astype(np.float32), rles, areas, confidence, uncertainty
     )
 
 

@@ -131,7 +131,6 @@ def run_segment(
                 depth=crops_depth_evidence(crops, depth.registered, gp),
                 width=width,
                 height=height,
-                predicted_iou=fused.predicted_iou,
             )
         risks = (
             risk_model.risk(features) if features is not None and risk_model is not None else None

@@ -19,7 +19,6 @@ from service.contract import (
     CONDITIONS,
     GATE_OUTPUT,
     INPUT_NAMES,
-    PREDICTED_IOU,
     Condition,
     output_name,
     output_names,
@@ -60,13 +59,11 @@ class ModelInfo:
 
 @dataclass(frozen=True)
 class PassOutput:
-    """One pass in model-input pixels: boxes [N, 4] xyxy, scores [N], masks [N, M, M], and
-    where the model has a predicted-IoU head, predicted_iou [N]."""
+    """One pass in model-input pixels: boxes [N, 4] xyxy, scores [N], masks [N, M, M]."""
 
     boxes: np.ndarray
     scores: np.ndarray
     masks: np.ndarray
-    predicted_iou: np.ndarray | None = None
 
 
 @dataclass(frozen=True)
@@ -112,8 +109,7 @@ class OnnxModel:
         self.conditions = tuple(
             c for c in CONDITIONS if output_name(c, "boxes") in self.info.outputs
         )
-        self.has_predicted_iou = output_name(Condition.FUSED, PREDICTED_IOU) in self.info.outputs
-        self._output_names = list(output_names(self.conditions, self.has_predicted_iou))
+        self._output_names = list(output_names(self.conditions))
         if GATE_OUTPUT in self.info.outputs:
             self._output_names.append(GATE_OUTPUT)
 
@@ -185,11 +181,6 @@ class OnnxModel:
                 boxes=values[output_name(c, "boxes")].reshape(-1, 4),
                 scores=values[output_name(c, "scores")].reshape(-1),
                 masks=values[output_name(c, "masks")].reshape(-1, m, m),
-                predicted_iou=(
-                    values[output_name(c, PREDICTED_IOU)].reshape(-1)
-                    if self.has_predicted_iou
-                    else None
-                ),
             )
             for c in self.conditions
         }

@@ -54,9 +54,6 @@ FEATURES: tuple[str, ...] = (
     "depth_spread",
     "depth_outline_step",
     "depth_inside_step",
-    # The model's predicted-IoU head, in models that have one (NaN in the others): the only
-    # evidence on the near-misses (best IoU 0.3-0.5) that make most bad detections.
-    "predicted_iou",
 )
 BORDER_PX = 2.0
 TREE_ARRAYS = ("feature", "threshold", "left", "right", "value")
@@ -74,15 +71,12 @@ def risk_features(
     depth: DepthEvidence,
     width: int,
     height: int,
-    predicted_iou: np.ndarray | None = None,
 ) -> np.ndarray:
     """The ``FEATURES`` of every fused object, float64 [N, len(FEATURES)].
 
     ``boxes`` xyxy, ``areas`` (mask pixels) and ``rles`` at the upload size ``width`` x
     ``height``; the mask head's confidence and uncertainty per object; ``mc`` the MC scores of
-    these objects (both modalities); ``depth`` the registered depth's evidence on their masks;
-    ``predicted_iou`` the model's estimate of each mask's IoU (None: a model without the head,
-    whose column is NaN and which no risk model fitted on it reads).
+    these objects (both modalities); ``depth`` the registered depth's evidence on their masks.
     """
     n = len(scores)
     boxes = np.asarray(boxes, np.float64).reshape(n, 4)
@@ -129,7 +123,6 @@ def risk_features(
         "depth_spread": depth.spread,
         "depth_outline_step": depth.outline_step,
         "depth_inside_step": depth.inside_step,
-        "predicted_iou": np.full(n, np.nan) if predicted_iou is None else predicted_iou,
     }
     if not n:
         return np.zeros((0, len(FEATURES)))
@@ -199,12 +192,7 @@ class Forest:
 
 @dataclass(frozen=True)
 class RiskModel:
-    """Boosted trees (log-odds) -> sigmoid -> isotonic calibration, and the operating point.
-
-    ``features``: the ones it was fitted on, in ``FEATURES`` order (a model without a
-    predicted-IoU head is fitted without that one); it reads those columns of a full
-    ``risk_features`` matrix.
-    """
+    """Boosted trees (log-odds) -> sigmoid -> isotonic calibration, and the operating point."""
 
     features: tuple[str, ...]
     init: float
@@ -215,22 +203,13 @@ class RiskModel:
     threshold: float  # pick_safe is false at risk >= threshold
     meta: Mapping[str, Any]
     forest: Forest | None = field(init=False, repr=False, compare=False)
-    columns: np.ndarray = field(init=False, repr=False, compare=False)
 
     def __post_init__(self) -> None:
-        unknown = [f for f in self.features if f not in FEATURES]
-        if unknown or list(self.features) != sorted(self.features, key=FEATURES.index):
-            raise ValueError(
-                f"risk model features {list(self.features)} are not in this service's "
-                f"{list(FEATURES)} order" + (f" (unknown: {unknown})" if unknown else "")
-            )
-        object.__setattr__(self, "columns", np.array([FEATURES.index(f) for f in self.features]))
         # Built at load, so a risk file that cannot be evaluated fails the start, not a request.
         object.__setattr__(self, "forest", Forest.of(self.trees) if self.trees else None)
 
     def raw(self, x: np.ndarray) -> np.ndarray:
-        """Uncalibrated probability of "bad" per row of the ``FEATURES`` matrix ``x``."""
-        x = x[:, self.columns]
+        """Uncalibrated probability of "bad" per row of the feature matrix ``x``."""
         trees = self.forest.predict(x).sum(axis=0) if self.forest is not None else 0.0
         logit = self.init + self.learning_rate * trees
         return 1.0 / (1.0 + np.exp(-logit))
@@ -263,6 +242,10 @@ class RiskModel:
     def from_json(cls, data: Mapping[str, Any]) -> RiskModel:
         if data.get("format") != FORMAT:
             raise ValueError(f"not a {FORMAT} risk model (format {data.get('format')!r})")
+        if tuple(data["features"]) != FEATURES:
+            raise ValueError(
+                f"risk model features {data['features']} differ from this service's {FEATURES}"
+            )
         trees = tuple(
             Tree(
                 feature=np.asarray(t["feature"], np.int64),
