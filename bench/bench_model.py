@@ -65,7 +65,7 @@ def int8_of(predictor: OnnxPredictor, scenes: BinPickingDataset, threads: int) -
     """``predictor``'s model quantized as `mmrnet quantize` does, loaded."""
     source = Path(predictor.model.info.path)
     out = source.with_name(f"{source.stem}.int8.onnx")
-    quantize(source, out, calibration_feeds(scenes), "minmax", ())
+    quantize(source, out, calibration_feeds(scenes), ())
     return OnnxPredictor(out, threads)
 
 

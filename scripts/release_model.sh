@@ -26,7 +26,10 @@ MODEL=models/mmrnet_default.onnx
 # INT8, quantized from the float model and gated against it on the test split: its card says
 # whether it passed and why; a model that fails the gate is not shipped (its file is removed).
 INT8=models/mmrnet_default.int8.onnx
-"$MMRNET" quantize --onnx "$MODEL" --out "$INT8" --calibration data/val data/val-novel
+# The depth trunk stays in float: quantized, it cost model 0.4.1 4.5 depth-only and 1.8 fused
+# mask AP on the test split (0.4.0 lost 0.6 and 0.1); in float, 0.0 and 0.1.
+"$MMRNET" quantize --onnx "$MODEL" --out "$INT8" --calibration data/val data/val-novel \
+  --float-nodes /depth/
 "$MMRNET" eval --onnx "$INT8" --data data/test data/test-novel --limit 200 \
   --out "$RUN/eval-int8" --card models/mmrnet_default.int8.json
 if "${MMRNET%/mmrnet}/python" -c 'import json, sys

@@ -43,9 +43,9 @@ class Settings(BaseSettings):
     score_threshold: float | None = Field(0.5, ge=0, le=1)
     # With both modalities: "mc" (default) judges each object by the MC thresholds below, the
     # paper's rule; "risk" by its calibrated pick risk against the operating point fitted with
-    # the model (its <model>.risk.json). Model 0.4.0's risk beats confidence on test-novel
-    # (AUROC +0.024) but at its operating point blocks more good picks than the MC rule on
-    # test (43% against 31%): opt-in until it wins on both; docs/api.md has the figures.
+    # the model (its <model>.risk.json). Model 0.4.1's risk beats confidence on test-novel
+    # (AUROC +0.030) and blocks fewer good picks there than the MC rule (35% against 45%), but
+    # more on test (34% against 31%): opt-in until it wins on both; docs/api.md has the figures.
     safety_policy: Literal["risk", "mc"] = "mc"
     # The risk model; None = beside the ONNX model as <model stem>.risk.json.
     risk_path: Path | None = None

@@ -52,12 +52,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--calibration-scenes", type=int, default=16, help="scenes used from each split"
     )
     parser.add_argument(
-        "--method",
-        choices=["minmax", "percentile", "entropy"],
-        default="minmax",
-        help="how activation ranges are chosen from the calibration scenes",
-    )
-    parser.add_argument(
         "--group-norm",
         choices=["torch", "as-exported"],
         default="torch",
@@ -100,7 +94,7 @@ def run(args: argparse.Namespace) -> int:
             graph = Path(tmp) / "torch_group_norm.onnx"
             export_torch_group_norm(args.onnx, float_card, graph)
         excluded = quantize(
-            graph, args.out, feeds, args.method, tuple(args.float_nodes), metadata_from=args.onnx
+            graph, args.out, feeds, tuple(args.float_nodes), metadata_from=args.onnx
         )
     samples.close()
     card = quantized_card(
@@ -112,7 +106,7 @@ def run(args: argparse.Namespace) -> int:
             "calibration": {
                 str(d): len(scenes) for d, scenes in zip(args.calibration, splits, strict=True)
             },
-            "method": args.method,
+            "method": "minmax",
             "group_norm": args.group_norm,
             "op_types": list(OP_TYPES),
             "float_nodes": list(args.float_nodes),
@@ -172,12 +166,16 @@ def quantize(
     source: Path,
     out: Path,
     feeds: Iterable[dict[str, np.ndarray]],
-    method: str,
     float_prefixes: Sequence[str],
     metadata_from: Path | None = None,
 ) -> list[str]:
     """Write the QDQ-quantized ``source`` to ``out`` with the metadata of ``metadata_from``
-    (default: ``source``) and ``quantization``; returns the nodes kept in float."""
+    (default: ``source``) and ``quantization``; returns the nodes kept in float.
+
+    Activation ranges are min-max over the calibration feeds: onnxruntime's histogram methods
+    (percentile, entropy) fail on a graph whose outputs vary in size from feed to feed, as the
+    detections do (onnxruntime issue #18792: ``np.asarray`` of differently shaped batches).
+    """
     import onnx
     from onnxruntime.quantization import (
         CalibrationDataReader,
@@ -195,11 +193,6 @@ def quantize(
         def get_next(self) -> dict[str, np.ndarray] | None:
             return next(self.feeds, None)
 
-    methods = {
-        "minmax": CalibrationMethod.MinMax,
-        "percentile": CalibrationMethod.Percentile,
-        "entropy": CalibrationMethod.Entropy,
-    }
     out.parent.mkdir(parents=True, exist_ok=True)
     with tempfile.TemporaryDirectory() as tmp:
         prepared = Path(tmp) / "prepared.onnx"
@@ -218,7 +211,7 @@ def quantize(
             weight_type=QuantType.QInt8,
             op_types_to_quantize=list(OP_TYPES),
             nodes_to_exclude=excluded,
-            calibrate_method=methods[method],
+            calibrate_method=CalibrationMethod.MinMax,
             calibration_providers=["CPUExecutionProvider"],
         )
     # The float model's metadata (name, version, input size, passes) is the service's contract.
