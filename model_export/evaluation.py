@@ -32,6 +32,11 @@ from service.perception.consistency import MCScores
 from service.perception.masks import rle_for_pycocotools
 
 GOOD_IOU = 0.5  # a fused detection is "good" if its best mask IoU with ground truth is >= this
+# Every pick-safety operating point (the pick risk's, the MC threshold's) is chosen on the shifted
+# validation split by one rule: flag at least this share of its bad detections, then as few good
+# ones as possible. One rule, so the two policies are compared at the same catch.
+CATCH = 0.9
+SHIFTED_VAL = "val-novel"  # other cameras, containers, light and objects than training's
 ALL_DETECTIONS = 0.0  # AP takes every detection the model returns
 
 

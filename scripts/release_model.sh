@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
-# The default model's release after a training segment: export -> evaluate -> fit the pick risk
-# -> silent-fault sweep -> 3D check -> INT8 quantization and its gate. Every step records its
-# command in the model card or its report.
+# The default model's release after a training segment: export -> study (and its MC threshold)
+# -> evaluate -> fit the pick risk -> silent-fault sweep -> 3D check -> INT8 quantization and its
+# gate. Every step records its command in the model card or its report.
 #
 #   scripts/release_model.sh VERSION [RUN_DIR]       (data/ from `mmrnet sim`, README)
 set -euo pipefail
@@ -14,6 +14,19 @@ MODEL=models/mmrnet_default.onnx
 # The weights are rounded to float16 before export, so the committed weights reproduce the ONNX.
 "$MMRNET" export --checkpoint "$RUN/last.pt" --out "$MODEL" --version "$VERSION" \
   --verify data/val --weights models/mmrnet_default.weights.pt
+# The study of the paper's claims on the new weights (comparison variants from runs/study where
+# trained). It chooses the MC policy's threshold on val-novel by the rule the pick risk's
+# operating point follows; the release stops here unless the service already defaults to it,
+# so every step below (fit-risk's MC comparison, the fault sweep) measures the served policy.
+"$MMRNET" study --runs runs/study --checkpoint default=models/mmrnet_default.weights.pt \
+  --data-root data --out docs/study --limit 100 --train-scenes 100 --fault-scenes 25
+"${MMRNET%/mmrnet}/python" -c 'import json, sys
+study = json.load(open(sys.argv[1]))
+chosen, default = study["reliability"]["threshold"]["mc_mask"], study["service_default_mc_mask"]
+if chosen != default:
+    sys.exit(f"the study chose mc_mask_threshold {chosen}; the service defaults to {default}: "
+             "set it in service/settings.py (and docs/api.md), then release again")' \
+  docs/study/study.json
 "$MMRNET" eval --onnx "$MODEL" --data data/test data/test-novel data/train --limit 200 \
   --out "$RUN/eval" --card models/mmrnet_default.json
 # Fitted on the shifted validation split, measured on splits it never saw.

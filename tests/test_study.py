@@ -16,6 +16,7 @@ import numpy as np
 import pytest
 
 from model_export.data.augment import SceneArrays
+from model_export.evaluation import DetectionRecord
 from model_export.faults import FAULTS, apply_fault, valid_depth
 from model_export.study.result import StudyResult
 from model_export.study.statistics import (
@@ -78,13 +79,41 @@ def test_threshold_rule_picks_the_lowest_threshold_flagging_80_percent() -> None
     mc = np.array([0.1, 0.2, 0.3, 0.4, 0.5, 0.35, 0.9, 0.95])
     bad = np.array([1, 1, 1, 1, 1, 0, 0, 0], bool)
     # 4 of 5 bad (80%) must satisfy mc < t: the 4th lowest bad MC is 0.4 -> t = 0.41
-    assert choose_threshold(mc, bad) == pytest.approx(0.41)
+    assert choose_threshold(mc, bad, target=0.8) == pytest.approx(0.41)
     assert choose_threshold(mc, bad, target=1.0) == pytest.approx(0.51)
     stats = flag_stats(mc, bad, 0.41)
     assert stats["bad_caught"] == pytest.approx(0.8)
     assert stats["good_lost"] == pytest.approx(1 / 3)  # 0.35 is flagged
+    assert choose_threshold(mc, bad) == pytest.approx(0.51)  # the default catch: 90%, 5 of 5
     assert choose_threshold(mc, np.zeros(8, bool)) is None
     assert choose_threshold(np.ones(5), np.ones(5, bool)) is None  # MC 1.0 cannot be flagged
+
+
+def _records(mc_mask: list[float], bad: list[bool]) -> list[DetectionRecord]:
+    return [
+        DetectionRecord(0, 0.9, m, m, m, m, m, m, 0.2 if b else 0.9, None)
+        for m, b in zip(mc_mask, bad, strict=True)
+    ]
+
+
+def test_thresholds_are_chosen_on_the_shifted_validation_split() -> None:
+    from model_export.study.evaluation import reliability_section
+
+    bad = [True] * 10 + [False] * 10
+    records = {
+        "val": _records([0.1] * 10 + [0.9] * 10, bad),  # in-distribution: would give 0.11
+        "val-novel": _records([0.5] * 10 + [0.9] * 10, bad),
+        "test": _records([0.4] * 10 + [0.55] * 5 + [0.95] * 5, bad),
+        "test-novel": _records([0.6] * 10 + [0.3] * 10, bad),
+    }
+    rel = reliability_section(records)
+    assert rel.threshold.mc_mask == pytest.approx(0.51)  # val-novel's, at the 90% catch
+    assert rel.chosen_on is not None and (rel.chosen_on.detections, rel.chosen_on.bad) == (20, 10)
+    assert "val-novel" in rel.rule and "90%" in rel.rule
+    assert rel.flags["test"]["mc_mask"]["bad_caught"] == 1.0
+    assert rel.flags["test"]["mc_mask"]["good_lost"] == 0.0
+    assert rel.flags["test-novel"]["mc_mask"]["bad_caught"] == 0.0  # 0.6 is not below 0.51
+    assert rel.flags["test-novel"]["mc_mask"]["good_lost"] == 1.0
 
 
 def test_reliability_bins_count_and_rate() -> None:
@@ -207,7 +236,7 @@ def tiny(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
                  "--size", SIZE, "--workers", "1"]) == 0  # fmt: skip
     data = root / "data"
     data.mkdir()
-    for split in ("train", "val", "test", "test-novel"):
+    for split in ("train", "val", "val-novel", "test", "test-novel"):
         (data / split).symlink_to(scenes, target_is_directory=True)
     run = root / "default"
     assert main(["train", "--data", str(scenes), "--out", str(run), "--profile", "tiny",
@@ -240,7 +269,7 @@ def test_study_reports_missing_variants_as_not_trained(tiny: dict[str, Path]) ->
                    "--checkpoint", f"default={tiny['default']}")  # fmt: skip
     assert list(study["variants"]) == ["default"]
     default = study["variants"]["default"]
-    assert set(default["splits"]) == {"train", "val", "test", "test-novel"}
+    assert set(default["splits"]) == {"train", "val", "val-novel", "test", "test-novel"}
     assert default["checkpoint"]["step"] == 6 and default["checkpoint"]["hardware"]
     assert set(study["faults"]) == {"none", *FAULTS}
     assert study["faults"]["rgb_black"]["on"]["health_failures"] == {"rgb:rgb_black": 2}

@@ -20,6 +20,7 @@ from typing import Any
 
 import numpy as np
 
+from model_export.evaluation import CATCH
 from model_export.risk.collect import Evidence, collect
 from service.inference.provenance import file_sha256
 from service.perception.risk import RiskModel
@@ -42,8 +43,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--catch",
         type=float,
-        default=0.9,
-        help="share of bad detections the operating point must flag on the fit split",
+        default=CATCH,
+        help="share of bad detections the operating point must flag on the fit split "
+        "(default: the one rule of every pick-safety operating point)",
     )
     parser.add_argument("--limit", type=int, help="use only the first N scenes of each split")
     parser.add_argument("--seed", type=int, default=0, help="seed of the trees and the folds")

@@ -15,14 +15,13 @@ from pathlib import Path
 import numpy as np
 from pycocotools import mask as mask_utils
 
+from model_export.evaluation import GOOD_IOU
 from service.dataplane.model import SegmentationModel
 from service.dataplane.result import SegmentParams, SegmentResult
 from service.dataplane.segment import run_segment
 from service.perception.masks import rle_for_pycocotools
 from service.perception.risk import FEATURES
 from service.settings import Settings
-
-GOOD_IOU = 0.5
 
 
 @dataclass(frozen=True)

@@ -26,7 +26,8 @@ import cv2
 import numpy as np
 
 from model_export.data.augment import SceneArrays
-from model_export.risk.collect import GOOD_IOU, best_ious, default_params
+from model_export.evaluation import GOOD_IOU
+from model_export.risk.collect import best_ious, default_params
 from model_export.risk.silent_faults import SILENT_FAULTS
 from service.contract import Condition, Modality
 from service.dataplane.model import SegmentationModel

@@ -20,7 +20,9 @@ from model_export.conditions import unimodal
 from model_export.data.dataset import BinPickingDataset, letterbox_scene, model_depth
 from model_export.evaluation import (
     ALL_DETECTIONS,
+    CATCH,
     GOOD_IOU,
+    SHIFTED_VAL,
     DetectionRecord,
     Predictor,
     coco_ap,
@@ -45,13 +47,18 @@ from model_export.study.result import (
     VariantResult,
 )
 from model_export.study.statistics import (
-    TARGET_BAD_RECALL,
     THRESHOLD_STEP,
     choose_threshold,
     flag_stats,
     reliability,
 )
-from model_export.study.variants import BUNDLED, SPLITS, TABLE_B_CONDITIONS, VARIANTS
+from model_export.study.variants import (
+    BUNDLED,
+    REPORTED,
+    SPLITS,
+    TABLE_B_CONDITIONS,
+    VARIANTS,
+)
 from service.contract import MODALITIES, Condition, Modality
 from service.dataplane.conditions import decide_condition, depth_refused
 from service.dataplane.errors import NoUsableModalityError
@@ -132,32 +139,37 @@ def measure_bundled(
 
 
 def reliability_section(records: dict[str, list[DetectionRecord]]) -> Reliability:
-    """Reliability on test, the threshold chosen on val, and what it flags on test."""
+    """Reliability on the reported splits, the thresholds chosen on the shifted validation split
+    (as the pick risk's operating point is: one rule), and what they flag where reported."""
     out = Reliability(
         rule=(
             f"the lowest MC-mask threshold t (step {THRESHOLD_STEP}) for which 'MC mask < t' "
-            f"flags at least {TARGET_BAD_RECALL:.0%} of the bad fused detections on the "
-            f"validation split (bad: best mask IoU with ground truth < {GOOD_IOU})"
+            f"flags at least {CATCH:.0%} of the bad fused detections on {SHIFTED_VAL}, the "
+            f"validation split shifted from training (bad: best mask IoU with ground truth "
+            f"< {GOOD_IOU})"
         ),
-        by_split={s: reliability(r) for s, r in records.items() if s in ("test", "test-novel")},
+        by_split={s: reliability(records[s]) for s in REPORTED if s in records},
     )
-    val = records.get("val", [])
-    if val:
-        bad = np.array([r.bad for r in val])
-        out.val = Count(len(val), int(bad.sum()))
+    chosen_on = records.get(SHIFTED_VAL, [])
+    if chosen_on:
+        bad = np.array([r.bad for r in chosen_on])
+        out.chosen_on = Count(len(chosen_on), int(bad.sum()))
         out.threshold = Thresholds(
-            mc_mask=choose_threshold([r.mc_mask for r in val], bad),
-            confidence=choose_threshold([r.score for r in val], bad),
+            mc_mask=choose_threshold([r.mc_mask for r in chosen_on], bad),
+            confidence=choose_threshold([r.score for r in chosen_on], bad),
         )
-    test = records.get("test", [])
-    if test:
-        bad = np.array([r.bad for r in test])
-        for kind, values in (
-            ("mc_mask", [r.mc_mask for r in test]),
-            ("confidence", [r.score for r in test]),
-        ):
-            threshold = getattr(out.threshold, kind)
-            out.on_test[kind] = flag_stats(np.array(values), bad, threshold)
+    for split in REPORTED:
+        if not records.get(split):
+            continue
+        bad = np.array([r.bad for r in records[split]])
+        out.flags[split] = {
+            kind: flag_stats(
+                np.array([getattr(r, attribute) for r in records[split]]),
+                bad,
+                getattr(out.threshold, kind),
+            )
+            for kind, attribute in (("mc_mask", "mc_mask"), ("confidence", "score"))
+        }
     return out
 
 

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 from collections import Counter
 
+from model_export.evaluation import SHIFTED_VAL
 from model_export.study.labels import (
     MIN_BAD,
     absent,
@@ -57,17 +58,22 @@ THRESHOLD = """\
 **Recommended default `mc_mask_threshold` = {threshold:.2f}** (the service currently defaults \
 to {service_default:.2f}; the lead engineer sets the service default from this value).
 
-Rule: {rule}. Chosen on {val_detections} validation detections ({val_bad} bad). On test it \
-flags {caught}% of the bad detections and {lost}% of the good ones ({bad} bad, {good} good); in \
-the service {flagged}% of all fused test detections would be marked pick-unsafe by the MC-mask \
-rule."""
-CONFIDENCE = """
-The same rule applied to the confidence score gives a threshold of {threshold:.2f}, which on \
-test catches {caught}% of bad detections and loses {lost}% of good ones."""
+Rule: {rule}. Chosen on {detections} detections of {split} ({bad} bad), the split the pick \
+risk's operating point is chosen on by the same rule (models/mmrnet_default.json, `pick_risk`).
+
+| flagging below the threshold | split | bad detections flagged | good detections flagged | all \
+fused detections flagged |
+|---|---|---|---|---|
+{rows}"""
+FLAG_ROW = (
+    "| {signal} < {threshold:.2f} | {split} ({bad} bad, {good} good) | {caught}% | {lost}% "
+    "| {flagged}% |"
+)
+SIGNALS = {"mc_mask": "MC mask", "confidence": "confidence"}
 INDICATIVE = """
 
-*Only {bad} bad validation detections: the threshold is indicative; regenerate on more scenes \
-before relying on it.*"""
+*Only {bad} bad detections to choose on: the threshold is indicative; regenerate on more \
+scenes before relying on it.*"""
 NO_THRESHOLD = "**No threshold chosen**: {why}."
 SUMMARY = """
 ## Summary: where our results match the paper
@@ -171,36 +177,40 @@ def render_report(study: StudyResult) -> str:
 def threshold_section(study: StudyResult) -> str:
     rel = study.reliability
     thr = None if rel is None else rel.threshold.mc_mask
-    if rel is None or thr is None or rel.val is None:
+    if rel is None or thr is None or rel.chosen_on is None:
         why = (
             f"the bundled model `{BUNDLED}` is not available"
             if BUNDLED not in study.variants
-            else "no validation split, no bad validation detection, or no threshold <= 1 "
-            "reaches the target"
+            else f"no {SHIFTED_VAL} split, no bad detection on it, or no threshold <= 1 reaches "
+            "the target"
         )
         return NO_THRESHOLD.format(why=why)
-    on_test = rel.on_test.get("mc_mask", {})
+    rows = [
+        FLAG_ROW.format(
+            signal=SIGNALS[kind],
+            threshold=stats["threshold"],
+            split=split,
+            bad=stats.get("bad", 0),
+            good=stats.get("good", 0),
+            caught=fmt(stats.get("bad_caught"), 100),
+            lost=fmt(stats.get("good_lost"), 100),
+            flagged=fmt(stats.get("flagged"), 100),
+        )
+        for kind in SIGNALS
+        for split, by_signal in rel.flags.items()
+        if (stats := by_signal.get(kind)) and stats.get("threshold") is not None
+    ]
     text = THRESHOLD.format(
         threshold=thr,
         service_default=study.service_default_mc_mask,
         rule=rel.rule,
-        val_detections=rel.val.detections,
-        val_bad=rel.val.bad,
-        caught=fmt(on_test.get("bad_caught"), 100),
-        lost=fmt(on_test.get("good_lost"), 100),
-        bad=on_test.get("bad", 0),
-        good=on_test.get("good", 0),
-        flagged=fmt(on_test.get("flagged"), 100),
+        detections=rel.chosen_on.detections,
+        split=SHIFTED_VAL,
+        bad=rel.chosen_on.bad,
+        rows="\n".join(rows),
     )
-    conf = rel.on_test.get("confidence", {})
-    if conf.get("threshold") is not None:
-        text += CONFIDENCE.format(
-            threshold=conf["threshold"],
-            caught=fmt(conf.get("bad_caught"), 100),
-            lost=fmt(conf.get("good_lost"), 100),
-        )
-    if rel.val.bad < MIN_BAD:
-        text += INDICATIVE.format(bad=rel.val.bad)
+    if rel.chosen_on.bad < MIN_BAD:
+        text += INDICATIVE.format(bad=rel.chosen_on.bad)
     return text
 
 

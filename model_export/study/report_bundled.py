@@ -8,7 +8,7 @@ from model_export.evaluation import GOOD_IOU
 from model_export.faults import FAULTS
 from model_export.study.labels import MIN_BAD, after, figure, fmt
 from model_export.study.result import FaultRun, StudyResult, percent
-from model_export.study.variants import BUNDLED, PAPER
+from model_export.study.variants import BUNDLED, PAPER, SPLITS
 from service.contract import CONDITIONS, Condition, Modality
 
 NOT_MEASURED = "Not measured (the bundled default model or the test split is missing)."
@@ -127,7 +127,7 @@ def table_c(study: StudyResult) -> str:
     if d is None:
         return NO_BUNDLED.format(bundled=BUNDLED)
     split_rows = []
-    for split in ("train", "val", "test", "test-novel"):
+    for split in SPLITS:
         s = d.splits.get(split)
         if s is None:
             continue

@@ -88,13 +88,15 @@ class Count:
 
 @dataclass
 class Reliability:
-    """Reliability on test and test-novel, the threshold chosen on val and what it flags."""
+    """Reliability on test and test-novel, the thresholds chosen on the shifted validation split
+    and what they flag on test and test-novel."""
 
     rule: str
     by_split: dict[str, SplitReliability] = field(default_factory=dict)
     threshold: Thresholds = field(default_factory=Thresholds)
-    on_test: dict[str, FlagStats] = field(default_factory=dict)  # mc_mask, confidence
-    val: Count | None = field(default=None, metadata=OMIT_NONE)
+    # split -> "mc_mask" / "confidence" -> what that signal's threshold flags there
+    flags: dict[str, dict[str, FlagStats]] = field(default_factory=dict)
+    chosen_on: Count | None = field(default=None, metadata=OMIT_NONE)
 
 
 @dataclass

@@ -10,10 +10,9 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from model_export.evaluation import DetectionRecord
+from model_export.evaluation import CATCH, DetectionRecord
 from model_export.study.result import Bin, Curve, FlagStats, SplitReliability
 
-TARGET_BAD_RECALL = 0.8  # the pick-unsafe MC threshold must flag this share of bad detections
 THRESHOLD_STEP = 0.01
 
 
@@ -109,7 +108,7 @@ def reliability_bins(signal: np.ndarray, good: np.ndarray, bins: int = 10) -> li
 def choose_threshold(
     values: Sequence[float] | np.ndarray,
     bad: np.ndarray,
-    target: float = TARGET_BAD_RECALL,
+    target: float = CATCH,
     step: float = THRESHOLD_STEP,
 ) -> float | None:
     """The lowest threshold t on a ``step`` grid in [0, 1] for which ``values < t`` flags at

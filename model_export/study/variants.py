@@ -4,9 +4,11 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+from model_export.evaluation import SHIFTED_VAL
 from service.contract import Condition
 
-SPLITS = ("train", "val", "test", "test-novel")
+SPLITS = ("train", "val", SHIFTED_VAL, "test", "test-novel")
+REPORTED = ("test", "test-novel")  # where thresholds chosen on SHIFTED_VAL are measured
 FUSIONS = ("concat", "gated")  # the variants with both backbones
 
 
