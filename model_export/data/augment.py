@@ -20,7 +20,12 @@ class SceneArrays:
 
 @dataclass
 class Augmenter:
-    """Flips, scale jitter, colour jitter on RGB, depth noise and dropout patches."""
+    """Flips, scale jitter, colour jitter on RGB, depth noise and dropout patches.
+
+    The colour jitter includes what differs between real cameras and lights and what the seen
+    domain's light barely varies: white balance (a gain per channel) and the response curve
+    (gamma). Model 0.4.1's RGB-only pass kept 0.63x of its test mask AP on test-novel, whose
+    light is coloured and dimmer, against 0.78x for depth only."""
 
     rng: np.random.Generator
     flip_prob: float = 0.5
@@ -28,6 +33,8 @@ class Augmenter:
     brightness: float = 0.3
     contrast: float = 0.3
     saturation: float = 0.3
+    white_balance: tuple[float, float] = (0.75, 1.25)  # gain of each channel
+    gamma: tuple[float, float] = (0.75, 1.35)
     depth_noise_m: float = 0.003
     dropout_patches: tuple[int, int] = (0, 6)
 
@@ -72,12 +79,14 @@ class Augmenter:
 
     def _colour(self, rgb: np.ndarray) -> np.ndarray:
         x = rgb.astype(np.float32)
+        x *= self.rng.uniform(*self.white_balance, size=3).astype(np.float32)
         x *= 1 + self.rng.uniform(-self.brightness, self.brightness)
         mean = x.mean()
         x = (x - mean) * (1 + self.rng.uniform(-self.contrast, self.contrast)) + mean
         grey = x.mean(axis=2, keepdims=True)
         x = (x - grey) * (1 + self.rng.uniform(-self.saturation, self.saturation)) + grey
-        return np.clip(x, 0, 255).astype(np.uint8)
+        x = np.clip(x, 0, 255)
+        return (255 * (x / 255) ** self.rng.uniform(*self.gamma)).astype(np.uint8)
 
     def _depth(self, depth: np.ndarray) -> np.ndarray:
         d = depth + self.rng.normal(0, self.depth_noise_m, depth.shape).astype(np.float32)
