@@ -58,7 +58,8 @@ def _to_rles(masks: Masks) -> list[RLE]:
 
 def mask_iou(source: Masks, target: Masks) -> np.ndarray:
     """IoU of masks (bool [N, H, W] arrays or COCO RLE lists) -> float64 [S, T]."""
-    s, t = _to_rles(source), _to_rles(target)
+    s = _to_rles(source)
+    t = s if target is source else _to_rles(target)  # the pick risk's overlap of a set with itself
     if not s or not t:
         return np.zeros((len(s), len(t)), dtype=np.float64)
     iou = mask_utils.iou(s, t, [0] * len(t))
