@@ -7,10 +7,11 @@ benchmark prints :func:`machine` and compares only ratios measured side by side 
 from __future__ import annotations
 
 import os
-import platform
 import time
 from collections.abc import Callable
 from pathlib import Path
+
+from model_export.machine import cpu_flags, cpu_model
 
 # The CPU features onnxruntime's int8 kernels use when present.
 INT8_FLAGS = ("avx2", "avx512f", "avx512_vnni", "avx_vnni", "amx_int8")
@@ -18,13 +19,9 @@ INT8_FLAGS = ("avx2", "avx512f", "avx512_vnni", "avx_vnni", "amx_int8")
 TIMED_PER_ROUND = 2
 
 
-def cpu_model() -> str:
-    return _cpuinfo("model name") or platform.processor() or "unknown CPU"
-
-
 def machine() -> str:
     """One line: CPU model, cores, its int8-relevant flags and the load average."""
-    flags = set((_cpuinfo("flags") or "").split())
+    flags = cpu_flags()
     int8 = " ".join(f for f in INT8_FLAGS if f in flags) or "none"
     return (
         f"CPU: {cpu_model()}, {os.cpu_count()} cores; int8 flags: {int8}; "
@@ -38,16 +35,6 @@ def load_average() -> str:
         return " ".join(Path("/proc/loadavg").read_text().split()[:3])
     except OSError:
         return "unknown"
-
-
-def _cpuinfo(field: str) -> str | None:
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith(field):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return None
 
 
 def interleaved_times(

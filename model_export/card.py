@@ -17,6 +17,7 @@ from typing import TYPE_CHECKING, Any
 
 from model_export.checkpoint.meta import is_complete, segments_of
 from model_export.evaluation import EvalReport
+from model_export.machine import cpu_model
 from model_export.plain import from_plain
 from model_export.quantization.gate import GATE_SPLIT, quality_gate
 from service.contract import CONDITIONS, Condition
@@ -136,7 +137,7 @@ def dataset_info(root: Path) -> dict[str, Any]:
 
 
 def hardware_description(device: torch.device | None = None) -> str:
-    """What a job runs on: the CUDA device's name, else the CPU with torch's thread count.
+    """What a job runs on: the CUDA device's name, else the CPU model with torch's thread count.
 
     ``device``: a ``torch.device`` (default: the first GPU if there is one, else the CPU).
     """
@@ -146,7 +147,7 @@ def hardware_description(device: torch.device | None = None) -> str:
         device = torch.device("cuda", 0) if torch.cuda.is_available() else torch.device("cpu")
     if device.type == "cuda":
         return torch.cuda.get_device_name(device)
-    return f"CPU, {torch.get_num_threads()} threads ({os.cpu_count()} cores)"
+    return f"CPU {cpu_model()}, {torch.get_num_threads()} threads ({os.cpu_count()} cores)"
 
 
 def model_card(
