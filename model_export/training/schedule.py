@@ -27,7 +27,8 @@ class Profile:
 
 
 PROFILES = {
-    # Sized for this project's 2-core CPU machine: ~0.6 s/step at 240x320.
+    # Sized for this project's 2-core CPU machines: 1.05-1.6 s/step at 240x320 (the default
+    # model's segments; the CPU model decides, see model_export/machine.py).
     "cpu": Profile(8000, 2, 3e-4, 300, 1000, 40, 100, 1),
     "gpu": Profile(30000, 8, 6e-4, 1000, 2000, 100, 500, 6),
     # A few iterations on tiny scenes: what CI runs.
