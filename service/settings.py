@@ -41,17 +41,19 @@ class Settings(BaseSettings):
     # Detections below this take no part in the response or MC; `mmrnet eval` uses the same
     # default, so offline MC figures describe what the service returns. None: the model's own.
     score_threshold: float | None = Field(0.5, ge=0, le=1)
-    # With both modalities: "mc" (default) judges each object by the MC thresholds below, the
-    # paper's rule; "risk" by its calibrated pick risk against the operating point fitted with
-    # the model (its <model>.risk.json). Model 0.4.1's risk beats confidence on test-novel
-    # (AUROC +0.030) and blocks fewer good picks there than the MC rule (35% against 45%), but
-    # more on test (34% against 31%): opt-in until it wins on both; docs/api.md has the figures.
-    safety_policy: Literal["risk", "mc"] = "mc"
+    # With both modalities: "risk" (default) judges each object by its calibrated pick risk
+    # against the operating point fitted with the model (its <model>.risk.json); "mc" by the MC
+    # thresholds below, the paper's rule. Both operating points come from one rule on val-novel;
+    # there, for model 0.4.2 on unseen splits, the MC rule blocks 52% of good picks on
+    # test-novel (38% on test) and the risk 31% (32%), catching 89% (87%) of bad detections
+    # against 94% (90%). docs/api.md has the figures.
+    safety_policy: Literal["risk", "mc"] = "risk"
     # The risk model; None = beside the ONNX model as <model stem>.risk.json.
     risk_path: Path | None = None
-    # From docs/study/report.md: the lowest threshold that flags >= 80% of bad detections on
-    # the validation split (`mmrnet study`); regenerate the study to re-derive it.
-    mc_mask_threshold: float = Field(0.72, ge=0, le=1)
+    # From docs/study/report.md (model 0.4.2): the lowest threshold that flags >= 90% of bad
+    # detections on val-novel, the pick risk's rule (`mmrnet study`; the release script stops
+    # until this default is the study's).
+    mc_mask_threshold: float = Field(0.77, ge=0, le=1)
     mc_box_threshold: float = Field(0.5, ge=0, le=1)
     # One modality left: "unsafe" marks every object unsafe (conservative); "score" keeps
     # objects whose detection score reaches degraded_score_threshold.

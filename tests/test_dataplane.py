@@ -99,7 +99,8 @@ def segment(
     settings: Settings | None = None,
     **kw: float | bool | None,
 ) -> SegmentResult:
-    settings = settings or Settings(degraded_policy="unsafe")
+    # Fake models have no risk model: the MC policy (the risk policy has tests of its own).
+    settings = settings or Settings(degraded_policy="unsafe", safety_policy="mc")
     return run_segment(model, settings, params(**kw), rgb, depth, "req")
 
 
@@ -236,7 +237,8 @@ def test_one_modality_runs_degraded_without_mc(
     assert (r.width, r.height) == (W_UP, H_UP)
     assert len(r.objects) == 2
     assert all(o.mc is None and o.reasons == ["degraded_mode"] for o in r.objects)
-    r = segment(FakeModel(), rgb, depth, Settings(degraded_policy="score"))  # 0.95 by default
+    settings = Settings(degraded_policy="score", safety_policy="mc")
+    r = segment(FakeModel(), rgb, depth, settings)  # 0.95 by default
     assert [o.reasons for o in r.objects] == [["degraded_low_score"]] * 2
 
 

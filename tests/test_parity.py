@@ -228,7 +228,8 @@ def test_uploads_of_another_aspect_ratio_are_letterboxed_not_squashed(
     side = 120
     model = SquareFinder()
     params = SegmentParams(0.5, 0.72, 0.5, None, False)
-    result = run_segment(model, Settings(), params, *square_upload(width, height, x, y, side), "r")
+    settings = Settings(safety_policy="mc")  # the square finder has no risk model
+    result = run_segment(model, settings, params, *square_upload(width, height, x, y, side), "r")
     lb = Letterbox.fit(width, height, W_IN, H_IN)
     assert lb.padded and result.mode is Condition.FUSED
 

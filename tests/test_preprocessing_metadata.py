@@ -133,15 +133,17 @@ def test_a_setting_that_contradicts_the_model_refuses_the_start(
     make_client: Callable[..., Any], far_only_model: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
     monkeypatch.setenv("MMRNET_DEPTH_MIN_M", "0.05")
-    client = make_client(model_path=far_only_model)
+    # The re-exported file has no risk model of its own: the MC policy, which needs none.
+    client = make_client(model_path=far_only_model, safety_policy="mc")
     assert client.get("/healthz").status_code == 200
     ready = client.get("/readyz")
     assert ready.status_code == 503 and "MMRNET_DEPTH_MIN_M=0.05" in ready.text
     # Restating the model's value is fine; so is leaving it unset (the model's is used).
     monkeypatch.setenv("MMRNET_DEPTH_MIN_M", "0.8")
-    assert make_client(model_path=far_only_model).get("/readyz").status_code == 200
+    ready = make_client(model_path=far_only_model, safety_policy="mc").get("/readyz")
+    assert ready.status_code == 200
     monkeypatch.delenv("MMRNET_DEPTH_MIN_M")
-    client = make_client(model_path=far_only_model)
+    client = make_client(model_path=far_only_model, safety_policy="mc")
     assert client.get("/readyz").status_code == 200
     assert client.get("/v1/model").json()["preprocessing"] == FAR_ONLY.to_dict()
 

@@ -116,7 +116,7 @@ def test_the_card_shows_float_and_int8_side_by_side(quantized: Path) -> None:
 def test_the_service_serves_the_quantized_model_by_setting(
     make_client: Callable[..., Any], quantized: Path, scene_files: dict[str, bytes]
 ) -> None:
-    client = make_client(model_path=quantized)
+    client = make_client(model_path=quantized, safety_policy="mc")  # no risk model fitted here
     model = client.get("/v1/model").json()
     assert model["ready"] and model["precision"] == "int8"
     assert model["card"]["quantization"]["source_sha256"]
@@ -148,5 +148,6 @@ def test_eval_writes_the_gate_into_the_quantized_card(
         "rgb_only",
         "depth_only",
     }
-    summary = make_client(model_path=folder / "int8.onnx").get("/v1/model").json()["card"]
+    client = make_client(model_path=folder / "int8.onnx", safety_policy="mc")  # no risk model
+    summary = client.get("/v1/model").json()["card"]
     assert summary["quantization"]["quality_gate_passed"] is gate["passed"]
