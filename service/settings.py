@@ -41,13 +41,13 @@ class Settings(BaseSettings):
     # Detections below this take no part in the response or MC; `mmrnet eval` uses the same
     # default, so offline MC figures describe what the service returns. None: the model's own.
     score_threshold: float | None = Field(0.5, ge=0, le=1)
-    # With both modalities: "risk" (default) judges each object by its calibrated pick risk
-    # against the operating point fitted with the model (its <model>.risk.json); "mc" by the MC
-    # thresholds below, the paper's rule. Both operating points come from one rule on val-novel;
-    # there, for model 0.4.2 on unseen splits, the MC rule blocks 52% of good picks on
-    # test-novel (38% on test) and the risk 31% (32%), catching 89% (87%) of bad detections
-    # against 94% (90%). docs/api.md has the figures.
-    safety_policy: Literal["risk", "mc"] = "risk"
+    # With both modalities: "mc" (default) judges each object by the MC thresholds below, the
+    # paper's rule; "risk" by its calibrated pick risk against the operating point fitted with
+    # the model (its <model>.risk.json). Both operating points come from one rule on val-novel.
+    # For model 0.4.2 the risk blocks fewer good picks on unseen splits (31% against 52% on
+    # test-novel), but under silent sensor faults it passes more bad detections (19% against 0%
+    # with depth 12 px off RGB): opt-in until its fit sees faulted frames. docs/api.md.
+    safety_policy: Literal["risk", "mc"] = "mc"
     # The risk model; None = beside the ONNX model as <model stem>.risk.json.
     risk_path: Path | None = None
     # From docs/study/report.md (model 0.4.2): the lowest threshold that flags >= 90% of bad
