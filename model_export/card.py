@@ -114,10 +114,10 @@ QUANTIZATION_MC_ROW = (
 PICK_RISK = """\
 Command: `{command}`
 
-`{file}`: unsafe at risk >= {threshold:.3f}, the operating point chosen by the rule "{rule}".
+`{file}`: unsafe at risk >= {threshold:.3f}{guard}, chosen by the rule "{rule}".
 On the fit split ({fit_detections} detections, {fit_bad:.0%} bad), out of fold, it flags \
-{fit_caught:.0%} of bad and {fit_good:.0%} of good detections. A detection is bad when its best \
-mask IoU with ground truth is below 0.5.
+{fit_caught:.0%} of bad and {fit_good:.0%} of good detections{fit_frames}. A detection is bad when \
+its best mask IoU with ground truth is below 0.5.
 
 | split | detections (bad) | AUROC risk | AUROC confidence | AUROC mask MC | risk gain [95% CI] \
 | bad flagged | good flagged | MC policy: bad / good flagged | ECE |
@@ -341,15 +341,29 @@ def _pick_risk_md(risk: dict[str, Any] | None) -> str:
             )
         )
     fit = risk["fit"]
+    oof = fit["out_of_fold_at_operating_point"]
+    overall = oof.get("all", oof)  # cards before 0.4.3 fitted on clean frames only
+    frames = [
+        f"{k} frames {oof[k]['bad_flagged']:.0%} / {oof[k]['good_flagged']:.0%}"
+        for k in ("clean", "faulted")
+        if k in oof
+    ]
     return PICK_RISK.format(
         command=risk["command"],
         file=risk["file"],
         threshold=risk["threshold"],
+        guard=(
+            ""
+            if risk.get("image_mc_threshold") is None
+            else f" or in a frame whose image mask MC is below {risk['image_mc_threshold']:.3f} "
+            "(the frame guard)"
+        ),
         rule=risk["rule"],
         fit_detections=fit["detections"],
         fit_bad=fit["bad_share"],
-        fit_caught=fit["out_of_fold_at_operating_point"]["bad_flagged"],
-        fit_good=fit["out_of_fold_at_operating_point"]["good_flagged"],
+        fit_caught=overall["bad_flagged"],
+        fit_good=overall["good_flagged"],
+        fit_frames=f" ({'; '.join(frames)})" if frames else "",
         rows="\n".join(rows),
     )
 

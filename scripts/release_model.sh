@@ -19,14 +19,8 @@ MODEL=models/mmrnet_default.onnx
 # operating point follows; the release stops here unless the service already defaults to it,
 # so every step below (fit-risk's MC comparison, the fault sweep) measures the served policy.
 "$MMRNET" study --runs runs/study --checkpoint default=models/mmrnet_default.weights.pt \
-  --data-root data --out docs/study --limit 100 --train-scenes 100 --fault-scenes 25
-"${MMRNET%/mmrnet}/python" -c 'import json, sys
-study = json.load(open(sys.argv[1]))
-chosen, default = study["reliability"]["threshold"]["mc_mask"], study["service_default_mc_mask"]
-if chosen != default:
-    sys.exit(f"the study chose mc_mask_threshold {chosen}; the service defaults to {default}: "
-             "set it in service/settings.py (and docs/api.md), then release again")' \
-  docs/study/study.json
+  --data-root data --out docs/study --limit 100 --train-scenes 100 --fault-scenes 25 \
+  --require-service-default
 "$MMRNET" eval --onnx "$MODEL" --data data/test data/test-novel data/train --limit 200 \
   --out "$RUN/eval" --card models/mmrnet_default.json
 # Fitted on the shifted validation split, measured on splits it never saw.

@@ -82,7 +82,14 @@ def test_fused_response_shape(client, scene, scene_files) -> None:
     assert body["image"] == {"width": w, "height": h}
     assert body["health"]["rgb"]["status"] == body["health"]["depth"]["status"] == "ok"
     assert body["model"]["name"] and body["model"]["version"]
-    assert set(body["thresholds"]) >= {"score", "mc_mask", "mc_box", "degraded_policy"}
+    assert set(body["thresholds"]) >= {
+        "score",
+        "risk",
+        "image_mc",
+        "mc_mask",
+        "mc_box",
+        "degraded_policy",
+    }
     assert r.headers["x-request-id"] == body["request_id"]
     stages = {"decode", "health", "preprocess", "inference", "postprocess", "consistency", "encode"}
     assert stages | {"total"} <= set(body["timings_ms"])

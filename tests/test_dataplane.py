@@ -15,7 +15,7 @@ from service.contract import CONDITIONS, Condition, Modality
 from service.dataplane.conditions import DEPTH_UNUSABLE, decide_condition
 from service.dataplane.errors import InputError, NoUsableModalityError, UnusableInputError
 from service.dataplane.model import SegmentationModel
-from service.dataplane.postprocess import Detections, consistency, detections_at
+from service.dataplane.postprocess import Detections, ObjectMC, consistency, detections_at
 from service.dataplane.result import SegmentParams, SegmentResult
 from service.dataplane.safety import PickPolicy, decide_safety, primary_reason
 from service.dataplane.segment import run_segment
@@ -190,6 +190,22 @@ def test_pick_safety_reasons() -> None:
     assert primary_reason(["mc_box_below_threshold", "mc_mask_below_threshold"]) == (
         "mc_mask_below_threshold"
     )
+
+
+def test_the_risk_policy_guards_a_frame_whose_image_mc_collapsed() -> None:
+    mc = ObjectMC(box=0.9, mask=0.9, box_per_modality={}, mask_per_modality={})
+    risk = PickPolicy(0.72, 0.5, "unsafe", 0.95, "risk", risk_threshold=0.2, image_mc_threshold=0.5)
+    assert decide_safety(Condition.FUSED, 0.9, mc, risk, risk=0.1, image_mc=0.7) == []
+    assert decide_safety(Condition.FUSED, 0.9, mc, risk, risk=0.1, image_mc=0.4) == [
+        "image_mc_below_threshold"
+    ]
+    both = decide_safety(Condition.FUSED, 0.9, mc, risk, risk=0.3, image_mc=0.4)
+    assert primary_reason(both) == "image_mc_below_threshold" and len(both) == 2
+    # Without a guard (an older risk file) and under the MC policy, the frame's MC plays no part.
+    unguarded = PickPolicy(0.72, 0.5, "unsafe", 0.95, "risk", risk_threshold=0.2)
+    assert decide_safety(Condition.FUSED, 0.9, mc, unguarded, risk=0.1, image_mc=0.1) == []
+    by_mc = PickPolicy(0.72, 0.5, "unsafe", 0.95, "mc", image_mc_threshold=0.5)
+    assert decide_safety(Condition.FUSED, 0.9, mc, by_mc, image_mc=0.1) == []
 
 
 # --- the whole request, through the fake model -------------------------------------------------

@@ -9,7 +9,14 @@ import pytest
 
 pytest.importorskip("sklearn")
 
-from model_export.risk.fit import _trees, export_trees, fit_risk, operating_point
+from model_export.risk.fit import (
+    FRAME_FALSE_ALARM,
+    _trees,
+    export_trees,
+    fit_risk,
+    frame_guard,
+    operating_point,
+)
 from model_export.risk.metrics import (
     auroc,
     bootstrap_auroc_gain,
@@ -83,6 +90,48 @@ def test_operating_point_flags_the_asked_share_of_bad() -> None:
     # ...and no higher threshold would still do so.
     higher = risk[risk > t].min()
     assert flag_rates(bad, risk >= higher)["bad_flagged"] < 0.75
+
+
+def test_operating_point_counts_what_the_frame_guard_already_flags() -> None:
+    risk = np.linspace(0.05, 0.95, 10)
+    bad = np.ones(10, bool)
+    guarded = np.zeros(10, bool)
+    guarded[:4] = True  # the four lowest-risk bad detections sit in guarded frames
+    t = operating_point(risk, bad, catch=0.8, flagged=guarded)
+    # 8 of 10 must be flagged, 4 already are: the threshold flags the top 4 of the other 6.
+    assert ((risk >= t) | guarded).sum() == 8 and (risk >= t).sum() == 4
+    assert operating_point(risk, bad, catch=0.8) == pytest.approx(risk[2])  # no guard: top 8
+    # The guard alone meets the rule: the risk flags nothing.
+    assert not (risk >= operating_point(risk, bad, 0.3, flagged=guarded)).any()
+
+
+def test_frame_guard_stops_the_asked_share_of_clean_frames() -> None:
+    rng = np.random.default_rng(0)
+    frames = 400
+    image_mc = rng.uniform(0.5, 0.9, frames)
+    ids = np.repeat(np.arange(frames), 3)  # three detections per frame share its image MC
+    clean = np.repeat(np.arange(frames) % 2 == 0, 3)
+    guard = frame_guard(np.repeat(image_mc, 3), ids, clean)
+    clean_frames = image_mc[::2]
+    assert (clean_frames < guard).mean() == pytest.approx(FRAME_FALSE_ALARM, abs=0.01)
+
+
+def test_fit_guards_faulted_frames_and_keeps_the_guard_in_json() -> None:
+    x, bad, groups = _synthetic(1600, 3)
+    faulted = groups % 4 == 0
+    column = FEATURES.index("image_mc_mask")
+    x[:, column] = np.where(faulted, 0.3, 0.75) + 0.05 * np.random.default_rng(3).random(len(x))
+    bad = bad | faulted  # a silently faulty camera: its frames' detections are bad
+    model, oof = fit_risk(x, bad, groups, catch=0.9, seed=0, meta={}, clean=~faulted)
+    assert model.image_mc_threshold is not None and 0.3 < model.image_mc_threshold < 0.8
+    assert (x[faulted, column] < model.image_mc_threshold).all()
+    assert ((oof >= model.threshold) | (x[:, column] < model.image_mc_threshold))[bad].mean() >= 0.9
+    loaded = RiskModel.from_json(json.loads(json.dumps(model.to_json())))
+    assert loaded.image_mc_threshold == model.image_mc_threshold
+    # A risk file from before the guard loads without one.
+    legacy = model.to_json()
+    del legacy["image_mc_threshold"]
+    assert RiskModel.from_json(legacy).image_mc_threshold is None
 
 
 def test_features_from_mc() -> None:

@@ -249,9 +249,14 @@ def _study(tiny: dict[str, Path], out: Path, *extra: str) -> dict:
 
     argv = ["study", "--data-root", str(tiny["data"]), "--out", str(out), "--limit", "3",
             "--fault-scenes", "2", "--gate-scenes", "1", "--threads", "1", *extra]  # fmt: skip
-    assert main(argv) == 0
+    rc = main(argv)
     assert (out / "report.md").is_file()
-    return json.loads((out / "study.json").read_text())
+    study = json.loads((out / "study.json").read_text())
+    chosen = (study["reliability"] or {}).get("threshold", {}).get("mc_mask")
+    # --require-service-default: the release stops unless the service serves the chosen value.
+    matches = chosen == study["service_default_mc_mask"]
+    assert rc == (3 if "--require-service-default" in extra and not matches else 0)
+    return study
 
 
 def _table(report: str, name: str) -> list[str]:
@@ -266,7 +271,8 @@ def _row(lines: list[str], label: str) -> str:
 def test_study_reports_missing_variants_as_not_trained(tiny: dict[str, Path]) -> None:
     out = tiny["root"] / "out"
     study = _study(tiny, out, "--runs", str(tiny["root"] / "no-runs"),
-                   "--checkpoint", f"default={tiny['default']}")  # fmt: skip
+                   "--checkpoint", f"default={tiny['default']}",
+                   "--require-service-default")  # fmt: skip
     assert list(study["variants"]) == ["default"]
     default = study["variants"]["default"]
     assert set(default["splits"]) == {"train", "val", "val-novel", "test", "test-novel"}

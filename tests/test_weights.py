@@ -13,6 +13,7 @@ import pytest
 torch = pytest.importorskip("torch")
 pytest.importorskip("onnx")
 
+from model_export.checkpoint.meta import RunInfo  # noqa: E402
 from model_export.weights import (  # noqa: E402
     FORMAT,
     load_init_weights,
@@ -191,3 +192,17 @@ def test_load_init_weights_reads_a_trainer_checkpoint(tmp_path: Path) -> None:
     state, _, metadata = load_init_weights(path)
     assert all(torch.equal(state[k], v) for k, v in ema.items())
     assert metadata["segments"] == segments
+
+
+def test_a_weights_file_reports_its_whole_schedule(tmp_path: Path) -> None:
+    """The study's runs table names the bundled weights' schedule, not a run of 0 steps."""
+    segments = [
+        {"steps": 6000, "wall_time_s": 6000, "hardware": "CPU A", "command": "mmrnet train a"},
+        {"steps": 3066, "wall_time_s": 5280, "hardware": "CPU B", "command": "mmrnet train b"},
+    ]
+    path = tmp_path / "w.pt"
+    save_weights({"w": torch.zeros(1)}, path, {"segments": segments}, {"variant": "gated"})
+    payload = torch.load(path, weights_only=True)
+    info = RunInfo.from_meta(path, {"config": payload["config"], **payload["metadata"]})
+    assert (info.step, info.steps, info.elapsed_s) == (9066, 9066, 11280.0)
+    assert info.complete and info.hardware == "CPU B" and info.command == "mmrnet train b"

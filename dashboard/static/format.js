@@ -87,6 +87,9 @@ export function unsafeText(reason, object, thresholds) {
     case "mc_box_below_threshold":
       return `box MC ${fmtNumber(mc.box)} < ${fmtNumber(thresholds?.mc_box)}: ` +
         "RGB and depth disagree on where this object is";
+    case "image_mc_below_threshold":
+      return `this frame's image MC is below ${fmtNumber(thresholds?.image_mc)}: ` +
+        "a camera may be silently faulty, so nothing in it is picked";
     case "risk_above_threshold":
       return `risk ${fmtNumber(object.risk)} ≥ ${fmtNumber(thresholds?.risk)}: ` +
         "likely a bad detection";

@@ -101,6 +101,20 @@ class RunInfo:
 
     @classmethod
     def from_meta(cls, path: str | Path, meta: dict[str, Any]) -> RunInfo:
+        segments = meta.get("segments") or []
+        if "step" not in meta and segments:
+            # A committed weights file: no run of its own, the finished schedule behind it.
+            steps = sum(s.get("steps") or 0 for s in segments)
+            return cls(
+                path=str(path),
+                variant=meta.get("config", {}).get("variant"),
+                step=steps,
+                steps=steps,
+                elapsed_s=float(sum(s.get("wall_time_s") or 0 for s in segments)),
+                hardware=segments[-1].get("hardware"),
+                command=segments[-1].get("command"),
+                complete=True,
+            )
         settings = meta.get("settings", {})
         size = settings.get("size")
         return cls(

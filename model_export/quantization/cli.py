@@ -36,6 +36,8 @@ from service.inference.provenance import file_sha256
 from service.inference.session import DEPTH_INPUT, PRESENCE_INPUT, RGB_INPUT
 
 OP_TYPES = ("Conv", "ConvTranspose", "Gemm")
+# onnxruntime's CalibrationMethod member for the activation ranges (why min-max: quantize()).
+CALIBRATION_METHOD = "MinMax"
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -106,7 +108,7 @@ def run(args: argparse.Namespace) -> int:
             "calibration": {
                 str(d): len(scenes) for d, scenes in zip(args.calibration, splits, strict=True)
             },
-            "method": "minmax",
+            "method": CALIBRATION_METHOD.lower(),
             "group_norm": args.group_norm,
             "op_types": list(OP_TYPES),
             "float_nodes": list(args.float_nodes),
@@ -211,7 +213,7 @@ def quantize(
             weight_type=QuantType.QInt8,
             op_types_to_quantize=list(OP_TYPES),
             nodes_to_exclude=excluded,
-            calibrate_method=CalibrationMethod.MinMax,
+            calibrate_method=CalibrationMethod[CALIBRATION_METHOD],
             calibration_providers=["CPUExecutionProvider"],
         )
     # The float model's metadata (name, version, input size, passes) is the service's contract.

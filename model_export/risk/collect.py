@@ -3,19 +3,22 @@
 Each scene's RGB and depth files go through ``service.dataplane.segment.run_segment`` exactly as
 an upload would (decode, sensor health, preprocessing, the ONNX model, paste, RLE, MC), so the
 features the risk model is fitted on are the ones the service computes. A fused detection is
-labelled bad when its best mask IoU with any ground-truth object is below ``GOOD_IOU``.
+labelled bad when its best mask IoU with any ground-truth object is below ``GOOD_IOU``. With a
+``FaultMix``, some scenes are sent under a silent sensor fault instead, re-encoded as a camera
+would upload them; their ground truth is unchanged.
 """
 
 from __future__ import annotations
 
-import json
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 from pycocotools import mask as mask_utils
 
+from model_export.data.dataset import BinPickingDataset
 from model_export.evaluation import GOOD_IOU
+from model_export.risk.silent_faults import FaultMix, scene_bytes
 from service.dataplane.model import SegmentationModel
 from service.dataplane.result import SegmentParams, SegmentResult
 from service.dataplane.segment import run_segment
@@ -32,6 +35,7 @@ class Evidence:
     bad: np.ndarray  # bool [N]: best mask IoU with ground truth < GOOD_IOU
     image_ids: np.ndarray  # int [N]
     best_iou: np.ndarray  # float64 [N]
+    faulted: np.ndarray  # bool [N]: the detection's scene was sent under a silent fault
 
     def column(self, name: str) -> np.ndarray:
         return self.features[:, FEATURES.index(name)]
@@ -72,32 +76,38 @@ def collect(
     settings: Settings,
     limit: int | None = None,
     progress: bool = True,
+    faults: FaultMix | None = None,
 ) -> Evidence:
-    """Run every scene of the split at ``root`` through the dataplane; fused-mode objects only."""
+    """Run every scene of the split at ``root`` through the dataplane; fused-mode objects only.
+
+    ``faults`` sends a share of the scenes under a silent sensor fault instead of as stored.
+    """
     from tqdm import tqdm
 
-    coco = json.loads((root / "annotations.json").read_text())
-    images = sorted(coco["images"], key=lambda im: im["id"])[:limit]
-    truth: dict[int, list[dict]] = {im["id"]: [] for im in images}
-    for ann in coco["annotations"]:
-        if ann["image_id"] in truth:
-            truth[ann["image_id"]].append(ann)
+    dataset = BinPickingDataset(root, limit=limit)
     params = default_params(settings, model.info.score_threshold)
     parts = []
-    for image in tqdm(images, desc=f"risk evidence {root.name}", disable=not progress):
+    for index, image in enumerate(
+        tqdm(dataset.images, desc=f"risk evidence {root.name}", disable=not progress)
+    ):
+        drawn = faults.draw(image["id"]) if faults is not None else None
+        if drawn is None:
+            rgb = (root / image["file_name"]).read_bytes()
+            depth = (root / image["depth_file_name"]).read_bytes()
+        else:
+            fault, severity, rng = drawn
+            rgb, depth = scene_bytes(fault.apply(dataset.load_raw(index), rng, severity))
         result = run_segment(
-            model,
-            settings,
-            params,
-            (root / image["file_name"]).read_bytes(),
-            (root / image["depth_file_name"]).read_bytes(),
-            request_id=f"{root.name}-{image['id']}",
+            model, settings, params, rgb, depth, request_id=f"{root.name}-{image['id']}"
         )
         if result.risk_features is None or not result.objects:
             continue  # not fused mode (a sensor check failed), or nothing detected
-        iou = best_ious(result, truth[image["id"]])
+        iou = best_ious(result, dataset.annotations[image["id"]])
         x = result.risk_features
-        parts.append(Evidence(x, iou < GOOD_IOU, np.full(len(x), image["id"]), iou))
+        n = len(x)
+        parts.append(
+            Evidence(x, iou < GOOD_IOU, np.full(n, image["id"]), iou, np.full(n, drawn is not None))
+        )
     if not parts:
         raise ValueError(f"{root}: no fused detections to collect")
     return Evidence.concat(parts)

@@ -19,13 +19,17 @@ the service's dataplane (health check, MC, pick risk and verdicts as served). AU
 a low image-level mask MC (overall, and the faulted modality's S_m) tells faulted frames from
 clean ones, against a low mean detection confidence; 0.5 is chance. *Bad passed*: bad
 detections (best mask IoU with ground truth < 0.5) that pick_safe still passes, under the
-service's policy and under the MC-threshold policy.
+service's policy (`{policy}`) and under the MC-threshold policy; *good blocked*: the good
+detections each blocks, the price of its caution. Faults marked * were held out of the pick
+risk's fit (`mmrnet fit-risk` fits on a share of faulted frames of the other families).
 
-Clean: mask AP {clean_ap:.1f}; pick_safe passes {clean_pass:.0%} of bad detections.
+Clean: mask AP {clean_ap:.1f}; pick_safe passes {clean_pass:.0%} of bad detections and blocks
+{clean_block:.0%} of good ones.
 
 | fault | severity | caught by health | mask AP | bad passed (service / MC) \
-| AUROC image MC | AUROC S_m of the faulted modality | AUROC confidence |
-|---|---|---|---|---|---|---|---|
+| good blocked (service / MC) | AUROC image MC | AUROC S_m of the faulted modality \
+| AUROC confidence |
+|---|---|---|---|---|---|---|---|---|
 """
 
 
@@ -44,14 +48,18 @@ def render_sweep(result: dict[str, Any], out: Path) -> None:
             data=result["data"],
             clean_ap=clean["mask_ap"],
             clean_pass=clean["bad_passed_service"],
+            clean_block=clean["good_blocked_service"],
+            policy=result["safety_policy"],
         )
     ]
     labels, mc_auc, sm_auc, conf_auc = [], [], [], []
     for name, fault in result["faults"].items():
         for severity, r in fault["severities"].items():
+            held_out = "" if fault.get("in_risk_fit", True) else "*"
             lines.append(
-                f"| {name} | {severity} | {r['caught_by_health']:.0%} | {r['mask_ap']:.1f} | "
-                f"{r['bad_passed_service']:.0%} / {r['bad_passed_mc']:.0%} | "
+                f"| {name}{held_out} | {severity} | {r['caught_by_health']:.0%} | "
+                f"{r['mask_ap']:.1f} | {r['bad_passed_service']:.0%} / {r['bad_passed_mc']:.0%} | "
+                f"{r['good_blocked_service']:.0%} / {r['good_blocked_mc']:.0%} | "
                 f"{_f(r['auroc_image_mc'])} | {_f(r['auroc_modality_mc'])} | "
                 f"{_f(r['auroc_confidence'])} |\n"
             )

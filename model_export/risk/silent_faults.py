@@ -8,12 +8,16 @@ output keeps high confidence while the wrong modality stops agreeing with it.
 Each fault maps a raw scene (uint8 RGB, depth in metres with NaN = invalid, at the stored size)
 to a faulted copy, at one of three severities. Ground truth is unchanged: the objects did not
 move, the camera misreported them.
+
+The pick risk is fitted on a mix of clean and faulted frames (``FaultMix``), so it learns what a
+silently wrong modality looks like; ``HELD_OUT_OF_RISK_FIT`` names the families its fit never
+sees, so the fault sweep also measures it on faults it was not shown.
 """
 
 from __future__ import annotations
 
 from collections.abc import Callable
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, field, replace
 
 import cv2
 import numpy as np
@@ -169,3 +173,42 @@ SILENT_FAULTS: dict[str, SilentFault] = {
         ),
     )
 }
+
+# One family per sensor stays out of the risk's fit: the sweep's measure of faults it never saw.
+HELD_OUT_OF_RISK_FIT: tuple[str, ...] = ("depth_flying_pixels", "rgb_rolling_exposure")
+RISK_FIT_FAULTS: tuple[str, ...] = tuple(n for n in SILENT_FAULTS if n not in HELD_OUT_OF_RISK_FIT)
+
+
+@dataclass(frozen=True)
+class FaultMix:
+    """``share`` of a split's scenes, each under one fault of ``families`` at one of its
+    severities, drawn per scene id: the same scenes get the same faults on every run."""
+
+    share: float
+    seed: int = 0
+    families: tuple[str, ...] = field(default=RISK_FIT_FAULTS)
+
+    def __post_init__(self) -> None:
+        if not 0.0 <= self.share <= 1.0:
+            raise ValueError(f"fault share must be in [0, 1], got {self.share}")
+        unknown = sorted(set(self.families) - set(SILENT_FAULTS))
+        if unknown or not self.families:
+            raise ValueError(f"unknown or no silent faults: {unknown or 'none given'}")
+
+    def draw(self, scene_id: int) -> tuple[SilentFault, float, np.random.Generator] | None:
+        """(fault, severity, the rng to apply it with) for scene ``scene_id``, or None if clean."""
+        rng = np.random.default_rng((self.seed, scene_id))
+        if rng.random() >= self.share:
+            return None
+        fault = SILENT_FAULTS[self.families[rng.integers(len(self.families))]]
+        return fault, fault.severities[rng.integers(len(fault.severities))], rng
+
+
+def scene_bytes(scene: SceneArrays) -> tuple[bytes, bytes]:
+    """The scene as the uploads a camera would send: RGB PNG, 16-bit millimetre depth PNG."""
+    ok_rgb, rgb = cv2.imencode(".png", cv2.cvtColor(scene.rgb, cv2.COLOR_RGB2BGR))
+    mm = np.nan_to_num(scene.depth_m, nan=0.0, posinf=0.0, neginf=0.0) * 1000.0
+    ok_depth, depth = cv2.imencode(".png", np.clip(np.rint(mm), 0, 65535).astype(np.uint16))
+    if not (ok_rgb and ok_depth):
+        raise ValueError("could not encode the scene as PNG")
+    return rgb.tobytes(), depth.tobytes()

@@ -6,9 +6,10 @@
 Every scene is sent clean and under each silent fault (``silent_faults.SILENT_FAULTS``) at each
 severity, as PNG bytes through ``run_segment``, so the health check, MC, risk and pick-safety
 verdicts are the service's own. Per fault and severity it measures: how often the health check
-caught it anyway, fused mask AP, how many bad detections pick_safe still passes (risk and MC
-policies), and how well image-level MC (overall and the faulted modality's S_m) separates
-faulted frames from clean ones (AUROC), against mean detection confidence doing the same.
+caught it anyway, fused mask AP, how many bad detections pick_safe still passes and how many
+good ones it blocks (the service's policy and the MC policy), and how well image-level MC
+(overall and the faulted modality's S_m) separates faulted frames from clean ones (AUROC),
+against mean detection confidence doing the same.
 Writes OUT.json, OUT.md and OUT.png.
 """
 
@@ -22,28 +23,17 @@ from collections import defaultdict
 from pathlib import Path
 from typing import Any
 
-import cv2
 import numpy as np
 
-from model_export.data.augment import SceneArrays
 from model_export.evaluation import GOOD_IOU
 from model_export.risk.collect import best_ious, default_params
-from model_export.risk.silent_faults import SILENT_FAULTS
+from model_export.risk.silent_faults import HELD_OUT_OF_RISK_FIT, SILENT_FAULTS, scene_bytes
 from service.contract import Condition, Modality
 from service.dataplane.model import SegmentationModel
 from service.dataplane.result import SegmentResult
 from service.dataplane.segment import run_segment
 from service.perception.risk import RiskModel
 from service.settings import Settings
-
-
-def scene_bytes(scene: SceneArrays) -> tuple[bytes, bytes]:
-    """The scene as the uploads a camera would send: RGB PNG, 16-bit millimetre depth PNG."""
-    ok_rgb, rgb = cv2.imencode(".png", cv2.cvtColor(scene.rgb, cv2.COLOR_RGB2BGR))
-    mm = np.nan_to_num(scene.depth_m, nan=0.0, posinf=0.0, neginf=0.0) * 1000.0
-    ok_depth, depth = cv2.imencode(".png", np.clip(np.rint(mm), 0, 65535).astype(np.uint16))
-    assert ok_rgb and ok_depth
-    return rgb.tobytes(), depth.tobytes()
 
 
 def frame_record(result: SegmentResult, truth: list[dict], mc_threshold: float) -> dict[str, Any]:
@@ -62,6 +52,12 @@ def frame_record(result: SegmentResult, truth: list[dict], mc_threshold: float) 
             sum(o.pick_safe for o, b in zip(result.objects, bad, strict=True) if b)
         ),
         "bad_passed_mc": int(((mc_mask >= mc_threshold) & bad).sum()) if fused else 0,
+        # The price of a verdict: good detections it blocks (a policy that blocks all passes none).
+        "good": int((~bad).sum()),
+        "good_blocked_service": int(
+            sum(not o.pick_safe for o, b in zip(result.objects, bad, strict=True) if not b)
+        ),
+        "good_blocked_mc": int(((mc_mask < mc_threshold) & ~bad).sum()) if fused else 0,
         "coco": [
             {"score": o.score, "segmentation": o.rle, "category_id": 1} for o in result.objects
         ],
@@ -110,6 +106,7 @@ def separation(clean: list[dict], faulted: list[dict], key: str) -> float | None
 
 def summarise(root: Path, ids: list[int], clean: list[dict], faulted: list[dict], m: Modality):
     bad = sum(r["bad"] for r in faulted)
+    good = sum(r["good"] for r in faulted)
     fused = [r for r in faulted if r["fused"]]
     return {
         "caught_by_health": 1.0 - len(fused) / max(len(faulted), 1),
@@ -117,6 +114,13 @@ def summarise(root: Path, ids: list[int], clean: list[dict], faulted: list[dict]
         "bad_detections": bad,
         "bad_passed_service": sum(r["bad_passed_service"] for r in faulted) / max(bad, 1),
         "bad_passed_mc": sum(r["bad_passed_mc"] for r in fused) / max(bad, 1),
+        "good_blocked_service": sum(r["good_blocked_service"] for r in faulted) / max(good, 1),
+        # Degraded frames get no MC: the MC policy blocks all their objects, as the service does.
+        "good_blocked_mc": (
+            sum(r["good_blocked_mc"] for r in fused)
+            + sum(r["good"] for r in faulted if not r["fused"])
+        )
+        / max(good, 1),
         "auroc_image_mc": separation(clean, fused, "image_mc"),
         "auroc_modality_mc": separation(clean, fused, f"s_{m.value}"),
         "auroc_confidence": separation([r for r in clean if r["fused"]], fused, "mean_confidence"),
@@ -162,6 +166,7 @@ def sweep(
     for fault in SILENT_FAULTS.values():
         out["faults"][fault.name] = {
             "modality": fault.modality.value,
+            "in_risk_fit": fault.name not in HELD_OUT_OF_RISK_FIT,
             "severities": {
                 fault.description.format(s=s): summarise(
                     root, ids, clean, records[(fault.name, s)], fault.modality
@@ -190,6 +195,7 @@ def run(args: argparse.Namespace) -> int:
     risk = load_risk_model(settings, file_sha256(args.onnx))
     result = sweep(model, risk, args.data, settings, args.limit, args.seed)
     result["command"] = args.command_line
+    result["safety_policy"] = settings.safety_policy
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.with_suffix(".json").write_text(json.dumps(result, indent=1) + "\n")
     render_sweep(result, args.out)

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
 import time
 from pathlib import Path
 
@@ -84,6 +85,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="detections at or above this take part in MC and reliability (the service's default)",
     )
     parser.add_argument("--threads", type=int, default=2, help="CPU threads (torch, OpenCV)")
+    parser.add_argument(
+        "--require-service-default",
+        action="store_true",
+        help="exit 3 (after writing the report) unless the service already defaults to the "
+        "chosen MC threshold: what the release script checks before measuring the served policy",
+    )
 
 
 def service_default_mc_mask() -> float:
@@ -146,6 +153,13 @@ def run(args: argparse.Namespace) -> int:
         + (f"{thr:.2f}" if thr is not None else "none (see report)"),
         flush=True,
     )
+    if args.require_service_default and thr != study.service_default_mc_mask:
+        print(
+            f"[study] the service defaults to mc_mask_threshold {study.service_default_mc_mask}: "
+            "set the chosen value in service/settings.py (and docs/api.md), then go on",
+            file=sys.stderr,
+        )
+        return 3
     return 0
 
 

@@ -138,6 +138,10 @@ def measure_bundled(
     return out
 
 
+# The signals a threshold is chosen for (Thresholds' fields) -> the DetectionRecord field read.
+SIGNALS = {"mc_mask": "mc_mask", "confidence": "score"}
+
+
 def reliability_section(records: dict[str, list[DetectionRecord]]) -> Reliability:
     """Reliability on the reported splits, the thresholds chosen on the shifted validation split
     (as the pick risk's operating point is: one rule), and what they flag where reported."""
@@ -155,20 +159,22 @@ def reliability_section(records: dict[str, list[DetectionRecord]]) -> Reliabilit
         bad = np.array([r.bad for r in chosen_on])
         out.chosen_on = Count(len(chosen_on), int(bad.sum()))
         out.threshold = Thresholds(
-            mc_mask=choose_threshold([r.mc_mask for r in chosen_on], bad),
-            confidence=choose_threshold([r.score for r in chosen_on], bad),
+            **{
+                signal: choose_threshold([getattr(r, field) for r in chosen_on], bad)
+                for signal, field in SIGNALS.items()
+            }
         )
     for split in REPORTED:
         if not records.get(split):
             continue
         bad = np.array([r.bad for r in records[split]])
         out.flags[split] = {
-            kind: flag_stats(
-                np.array([getattr(r, attribute) for r in records[split]]),
+            signal: flag_stats(
+                np.array([getattr(r, field) for r in records[split]]),
                 bad,
-                getattr(out.threshold, kind),
+                getattr(out.threshold, signal),
             )
-            for kind, attribute in (("mc_mask", "mc_mask"), ("confidence", "score"))
+            for signal, field in SIGNALS.items()
         }
     return out
 

@@ -172,6 +172,8 @@ class PickThresholds(BaseModel):
     score: float
     safety_policy: SafetyPolicy
     risk: float | None  # the operating point: unsafe at risk >= this (the "risk" policy)
+    # The risk policy's frame guard: below this image mask MC no object of the frame is safe.
+    image_mc: float | None
     mc_mask: float
     mc_box: float
     degraded_policy: DegradedPolicy
@@ -182,6 +184,7 @@ class PickThresholds(BaseModel):
             score=params.score_threshold,
             safety_policy=policy.safety_policy,
             risk=policy.risk_threshold,
+            image_mc=policy.image_mc_threshold,
             mc_mask=params.mc_mask_threshold,
             mc_box=params.mc_box_threshold,
             degraded_policy=policy.degraded_policy,

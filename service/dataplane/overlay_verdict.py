@@ -39,6 +39,9 @@ def reason_text(o: ObjectResult, result: SegmentResult) -> str:
         return f"safe, no pick point: {(g.pick_unavailable or '').replace('_', ' ')}"
     reason = primary_reason(o.reasons)
     pol, params = result.policy, result.params
+    if reason == "image_mc_below_threshold" and result.mc is not None:
+        image_mc = result.mc.mask.image_mc or 0.0
+        return f"frame: image MC {image_mc:.2f} < {pol.image_mc_threshold:.2f}"
     if reason == "risk_above_threshold" and o.risk is not None:
         return f"risk {o.risk:.2f} >= {pol.risk_threshold:.2f}"
     if reason == "mc_mask_below_threshold" and o.mc is not None:

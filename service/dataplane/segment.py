@@ -43,6 +43,7 @@ def pick_policy(
     return PickPolicy(
         safety_policy=settings.safety_policy,
         risk_threshold=risk_model.threshold if risk_model is not None else None,
+        image_mc_threshold=risk_model.image_mc_threshold if risk_model is not None else None,
         mc_mask_threshold=params.mc_mask_threshold,
         mc_box_threshold=params.mc_box_threshold,
         degraded_policy=settings.degraded_policy,
@@ -136,12 +137,13 @@ def run_segment(
             risk_model.risk(features) if features is not None and risk_model is not None else None
         )
         policy = pick_policy(params, settings, risk_model)
+        image_mc = mc.mask.image_mc if mc is not None else None
         objects = []
         for k in range(len(fused)):
             mc_k = object_mc(mc, k) if mc is not None else None
             score = float(fused.scores[k])
             risk = float(risks[k]) if risks is not None else None
-            reasons = decide_safety(condition, score, mc_k, policy, risk)
+            reasons = decide_safety(condition, score, mc_k, policy, risk, image_mc)
             objects.append(
                 ObjectResult(
                     id=k,

@@ -59,7 +59,7 @@ def _to_rles(masks: Masks) -> list[RLE]:
 def mask_iou(source: Masks, target: Masks) -> np.ndarray:
     """IoU of masks (bool [N, H, W] arrays or COCO RLE lists) -> float64 [S, T]."""
     s = _to_rles(source)
-    t = s if target is source else _to_rles(target)  # the pick risk's overlap of a set with itself
+    t = _to_rles(target)
     if not s or not t:
         return np.zeros((len(s), len(t)), dtype=np.float64)
     iou = mask_utils.iou(s, t, [0] * len(t))

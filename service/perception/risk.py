@@ -202,6 +202,9 @@ class RiskModel:
     calibration_y: np.ndarray  # calibrated probability at each
     threshold: float  # pick_safe is false at risk >= threshold
     meta: Mapping[str, Any]
+    # The frame guard: below this image mask MC, a frame is treated as silently faulty and none
+    # of its objects is pick-safe (None: no guard, risk files fitted before it).
+    image_mc_threshold: float | None = None
     forest: Forest | None = field(init=False, repr=False, compare=False)
 
     def __post_init__(self) -> None:
@@ -235,6 +238,7 @@ class RiskModel:
             ],
             "calibration": {"x": self.calibration_x.tolist(), "y": self.calibration_y.tolist()},
             "threshold": self.threshold,
+            "image_mc_threshold": self.image_mc_threshold,
             "meta": dict(self.meta),
         }
 
@@ -265,6 +269,11 @@ class RiskModel:
             calibration_y=np.asarray(data["calibration"]["y"], np.float64),
             threshold=float(data["threshold"]),
             meta=data.get("meta", {}),
+            image_mc_threshold=(
+                None
+                if data.get("image_mc_threshold") is None
+                else float(data["image_mc_threshold"])
+            ),
         )
 
     @classmethod

@@ -1,0 +1,105 @@
+"""Silent faults in the pick risk's fit and in the fault sweep, through the bundled model."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+pytest.importorskip("sklearn")
+
+from model_export.risk.collect import collect
+from model_export.risk.report import render_sweep
+from model_export.risk.silent_faults import (
+    HELD_OUT_OF_RISK_FIT,
+    RISK_FIT_FAULTS,
+    SILENT_FAULTS,
+    FaultMix,
+)
+from model_export.risk.sweep import sweep
+from service.inference.session import OnnxModel
+from service.settings import Settings
+
+SAMPLE = Path(__file__).resolve().parent / "data" / "sample"
+SAMPLE_ID = 2  # the one scene's id in its annotations.json
+
+
+@pytest.fixture(scope="module")
+def served(model_path: Path) -> tuple[OnnxModel, Settings]:
+    settings = Settings(model_path=model_path, safety_policy="mc", intra_op_threads=2)
+    return OnnxModel(model_path, 2, 1), settings
+
+
+def test_fault_mix_draws_a_share_of_scenes_deterministically() -> None:
+    mix = FaultMix(0.3, seed=1)
+    draws = [mix.draw(i) for i in range(2000)]
+    faulted = [d for d in draws if d is not None]
+    assert 0.26 < len(faulted) / len(draws) < 0.34
+    assert {fault.name for fault, _, _ in faulted} == set(RISK_FIT_FAULTS)
+    assert not set(HELD_OUT_OF_RISK_FIT) & set(RISK_FIT_FAULTS)
+    assert all(s in fault.severities for fault, s, _ in faulted)
+    # The same scene id gets the same fault and severity on every run.
+    again = FaultMix(0.3, seed=1)
+    for i in (0, 7, 1999):
+        a, b = draws[i], again.draw(i)
+        assert (a is None) == (b is None)
+        if a is not None and b is not None:
+            assert (a[0].name, a[1]) == (b[0].name, b[1])
+    assert FaultMix(0.0).draw(5) is None
+
+
+@pytest.mark.parametrize(
+    "share, families",
+    [(1.5, RISK_FIT_FAULTS), (-0.1, RISK_FIT_FAULTS), (0.3, ("nope",)), (0.3, ())],
+)
+def test_fault_mix_rejects_what_it_cannot_draw(share: float, families: tuple[str, ...]) -> None:
+    with pytest.raises(ValueError):
+        FaultMix(share, families=families)
+
+
+def test_collect_sends_faulted_scenes_through_the_service(served) -> None:
+    model, settings = served
+    clean = collect(model, SAMPLE, settings, progress=False)
+    assert len(clean.bad) >= 5, "the bundled model should find the sample's objects"
+    assert not clean.faulted.any()
+    # share 0 is the clean split, byte for byte.
+    assert np.array_equal(
+        collect(model, SAMPLE, settings, progress=False, faults=FaultMix(0.0)).features,
+        clean.features,
+    )
+
+    worst = next(
+        mix
+        for seed in range(100)
+        if (mix := FaultMix(1.0, seed=seed, families=("depth_shift",))).draw(SAMPLE_ID)[1] == 12
+    )
+    shifted = collect(model, SAMPLE, settings, progress=False, faults=worst)
+    assert shifted.faulted.all()
+    # Depth 12 px off RGB: the depth pass stops agreeing with the fused output (S_depth falls),
+    # while the RGB pass, untouched, does not fall as far.
+    depth_drop = clean.column("image_mc_mask_depth")[0] - shifted.column("image_mc_mask_depth")[0]
+    rgb_drop = clean.column("image_mc_mask_rgb")[0] - shifted.column("image_mc_mask_rgb")[0]
+    assert depth_drop > 0.02 and depth_drop > rgb_drop
+
+
+def test_fault_sweep_measures_both_policies_and_marks_held_out_faults(served, tmp_path) -> None:
+    model, settings = served
+    result = sweep(model, None, SAMPLE, settings, limit=1, seed=0)
+    result |= {"command": "test", "safety_policy": settings.safety_policy}
+    assert set(result["faults"]) == set(SILENT_FAULTS)
+    for name, fault in result["faults"].items():
+        assert fault["in_risk_fit"] == (name not in HELD_OUT_OF_RISK_FIT)
+        for r in fault["severities"].values():
+            for key in ("bad_passed_service", "bad_passed_mc", "good_blocked_service"):
+                assert 0.0 <= r[key] <= 1.0
+    # Clean frames: the service's MC policy and the sweep's MC count are the same rule.
+    clean = result["clean"]
+    assert clean["good_blocked_service"] == pytest.approx(clean["good_blocked_mc"])
+    assert clean["mask_ap"] > 20, "the bundled model should segment the sample scene"
+    render_sweep(json.loads(json.dumps(result)), tmp_path / "sweep")
+    table = (tmp_path / "sweep.md").read_text()
+    for name in HELD_OUT_OF_RISK_FIT:
+        assert f"| {name}* |" in table
+    assert "| depth_shift |" in table
