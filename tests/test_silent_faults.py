@@ -10,7 +10,8 @@ import pytest
 
 pytest.importorskip("sklearn")
 
-from model_export.risk.collect import collect
+from model_export.evaluation import GOOD_IOU
+from model_export.risk.collect import best_ious, collect, default_params
 from model_export.risk.report import render_sweep
 from model_export.risk.silent_faults import (
     HELD_OUT_OF_RISK_FIT,
@@ -19,7 +20,9 @@ from model_export.risk.silent_faults import (
     FaultMix,
 )
 from model_export.risk.sweep import sweep
+from service.dataplane.segment import run_segment
 from service.inference.session import OnnxModel
+from service.perception.risk import RiskModel
 from service.settings import Settings
 
 SAMPLE = Path(__file__).resolve().parent / "data" / "sample"
@@ -86,20 +89,33 @@ def test_collect_sends_faulted_scenes_through_the_service(served) -> None:
 
 def test_fault_sweep_measures_both_policies_and_marks_held_out_faults(served, tmp_path) -> None:
     model, settings = served
-    result = sweep(model, None, SAMPLE, settings, limit=1, seed=0)
+    risk = RiskModel.load(settings.resolved_risk_path)
+    result = sweep(model, risk, SAMPLE, settings, limit=1, seed=0)
     result |= {"command": "test", "safety_policy": settings.safety_policy}
     assert set(result["faults"]) == set(SILENT_FAULTS)
     for name, fault in result["faults"].items():
         assert fault["in_risk_fit"] == (name not in HELD_OUT_OF_RISK_FIT)
         for r in fault["severities"].values():
-            for key in ("bad_passed_service", "bad_passed_mc", "good_blocked_service"):
-                assert 0.0 <= r[key] <= 1.0
-    # Clean frames: the service's MC policy and the sweep's MC count are the same rule.
+            for policy in ("risk", "mc"):
+                assert 0.0 <= r[f"bad_passed_{policy}"] <= 1.0
+                assert 0.0 <= r[f"good_blocked_{policy}"] <= 1.0
+    # The sweep's MC-policy verdicts on the clean frame are the ones the service serves.
     clean = result["clean"]
-    assert clean["good_blocked_service"] == pytest.approx(clean["good_blocked_mc"])
     assert clean["mask_ap"] > 20, "the bundled model should segment the sample scene"
+    served_result = run_segment(
+        model,
+        settings,
+        default_params(settings, model.info.score_threshold),
+        (SAMPLE / "rgb.png").read_bytes(),
+        (SAMPLE / "depth.png").read_bytes(),
+        "test",
+    )
+    truth = json.loads((SAMPLE / "annotations.json").read_text())["annotations"]
+    good = best_ious(served_result, truth) >= GOOD_IOU
+    blocked = [not o.pick_safe for o, g in zip(served_result.objects, good, strict=True) if g]
+    assert clean["good_blocked_mc"] == pytest.approx(np.mean(blocked))
     render_sweep(json.loads(json.dumps(result)), tmp_path / "sweep")
     table = (tmp_path / "sweep.md").read_text()
     for name in HELD_OUT_OF_RISK_FIT:
         assert f"| {name}* |" in table
-    assert "| depth_shift |" in table
+    assert "| depth_shift |" in table and "n/a" not in table.split("| fault |")[1]

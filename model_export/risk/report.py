@@ -10,6 +10,11 @@ def _f(v: float | None, fmt: str = ".2f") -> str:
     return "n/a" if v is None else format(v, fmt)
 
 
+def _pair(r: dict[str, Any], kind: str) -> str:
+    """``risk% / mc%`` of one measure (n/a for the risk policy without a risk model)."""
+    return " / ".join(_f(r.get(f"{kind}_{p}"), ".0%") for p in ("risk", "mc"))
+
+
 SWEEP_HEAD = """# Silent sensor faults
 
 `{command}`
@@ -19,15 +24,15 @@ the service's dataplane (health check, MC, pick risk and verdicts as served). AU
 a low image-level mask MC (overall, and the faulted modality's S_m) tells faulted frames from
 clean ones, against a low mean detection confidence; 0.5 is chance. *Bad passed*: bad
 detections (best mask IoU with ground truth < 0.5) that pick_safe still passes, under the
-service's policy (`{policy}`) and under the MC-threshold policy; *good blocked*: the good
-detections each blocks, the price of its caution. Faults marked * were held out of the pick
+risk policy (per-object risk behind the frame guard) and under the MC policy (the service
+defaults to `{policy}`); *good blocked*: the good detections each blocks, the price of its
+caution. Faults marked * were held out of the pick
 risk's fit (`mmrnet fit-risk` fits on a share of faulted frames of the other families).
 
-Clean: mask AP {clean_ap:.1f}; pick_safe passes {clean_pass:.0%} of bad detections and blocks
-{clean_block:.0%} of good ones.
+Clean: mask AP {clean_ap:.1f}; bad passed (risk / MC) {clean_pass}; good blocked {clean_block}.
 
-| fault | severity | caught by health | mask AP | bad passed (service / MC) \
-| good blocked (service / MC) | AUROC image MC | AUROC S_m of the faulted modality \
+| fault | severity | caught by health | mask AP | bad passed (risk / MC) \
+| good blocked (risk / MC) | AUROC image MC | AUROC S_m of the faulted modality \
 | AUROC confidence |
 |---|---|---|---|---|---|---|---|---|
 """
@@ -47,8 +52,8 @@ def render_sweep(result: dict[str, Any], out: Path) -> None:
             scenes=result["scenes"],
             data=result["data"],
             clean_ap=clean["mask_ap"],
-            clean_pass=clean["bad_passed_service"],
-            clean_block=clean["good_blocked_service"],
+            clean_pass=_pair(clean, "bad_passed"),
+            clean_block=_pair(clean, "good_blocked"),
             policy=result["safety_policy"],
         )
     ]
@@ -58,8 +63,7 @@ def render_sweep(result: dict[str, Any], out: Path) -> None:
             held_out = "" if fault.get("in_risk_fit", True) else "*"
             lines.append(
                 f"| {name}{held_out} | {severity} | {r['caught_by_health']:.0%} | "
-                f"{r['mask_ap']:.1f} | {r['bad_passed_service']:.0%} / {r['bad_passed_mc']:.0%} | "
-                f"{r['good_blocked_service']:.0%} / {r['good_blocked_mc']:.0%} | "
+                f"{r['mask_ap']:.1f} | {_pair(r, 'bad_passed')} | {_pair(r, 'good_blocked')} | "
                 f"{_f(r['auroc_image_mc'])} | {_f(r['auroc_modality_mc'])} | "
                 f"{_f(r['auroc_confidence'])} |\n"
             )

@@ -7,7 +7,7 @@ Every scene is sent clean and under each silent fault (``silent_faults.SILENT_FA
 severity, as PNG bytes through ``run_segment``, so the health check, MC, risk and pick-safety
 verdicts are the service's own. Per fault and severity it measures: how often the health check
 caught it anyway, fused mask AP, how many bad detections pick_safe still passes and how many
-good ones it blocks (the service's policy and the MC policy), and how well image-level MC
+good ones it blocks (under the risk policy and under the MC policy), and how well image-level MC
 (overall and the faulted modality's S_m) separates faulted frames from clean ones (AUROC),
 against mean detection confidence doing the same.
 Writes OUT.json, OUT.md and OUT.png.
@@ -20,6 +20,8 @@ import contextlib
 import io
 import json
 from collections import defaultdict
+from collections.abc import Mapping
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
@@ -31,37 +33,45 @@ from model_export.risk.silent_faults import HELD_OUT_OF_RISK_FIT, SILENT_FAULTS,
 from service.contract import Condition, Modality
 from service.dataplane.model import SegmentationModel
 from service.dataplane.result import SegmentResult
-from service.dataplane.segment import run_segment
+from service.dataplane.safety import PickPolicy, decide_safety
+from service.dataplane.segment import pick_policy, run_segment
 from service.perception.risk import RiskModel
 from service.settings import Settings
 
+POLICIES = ("risk", "mc")  # both safety policies, whichever the service defaults to
 
-def frame_record(result: SegmentResult, truth: list[dict], mc_threshold: float) -> dict[str, Any]:
-    """What one answer says about its frame and its objects."""
+
+def frame_record(
+    result: SegmentResult, truth: list[dict], policies: Mapping[str, PickPolicy]
+) -> dict[str, Any]:
+    """What one answer says about its frame and its objects, judged by each policy as the
+    service's ``decide_safety`` would (``result.policy`` is only the one it was served with)."""
     fused = result.mode is Condition.FUSED and result.mc is not None
     iou = best_ious(result, truth)
     bad = iou < GOOD_IOU
     scores = np.array([o.score for o in result.objects])
-    mc_mask = np.array([o.mc.mask if o.mc else np.nan for o in result.objects])
+    image_mc = result.mc.mask.image_mc if result.mc is not None else None
     record: dict[str, Any] = {
         "fused": fused,
         "mean_confidence": float(scores.mean()) if len(scores) else 0.0,
         "objects": len(scores),
         "bad": int(bad.sum()),
-        "bad_passed_service": int(
-            sum(o.pick_safe for o, b in zip(result.objects, bad, strict=True) if b)
-        ),
-        "bad_passed_mc": int(((mc_mask >= mc_threshold) & bad).sum()) if fused else 0,
-        # The price of a verdict: good detections it blocks (a policy that blocks all passes none).
         "good": int((~bad).sum()),
-        "good_blocked_service": int(
-            sum(not o.pick_safe for o, b in zip(result.objects, bad, strict=True) if not b)
-        ),
-        "good_blocked_mc": int(((mc_mask < mc_threshold) & ~bad).sum()) if fused else 0,
         "coco": [
             {"score": o.score, "segmentation": o.rle, "category_id": 1} for o in result.objects
         ],
     }
+    for name, policy in policies.items():
+        unsafe = np.array(
+            [
+                bool(decide_safety(result.mode, o.score, o.mc, policy, o.risk, image_mc))
+                for o in result.objects
+            ],
+            bool,
+        )
+        # The price of a verdict beside its catch: a policy that blocks all passes no bad one.
+        record[f"bad_passed_{name}"] = int((~unsafe & bad).sum())
+        record[f"good_blocked_{name}"] = int((unsafe & ~bad).sum())
     if fused and result.mc is not None:
         mask = result.mc.mask
         record["image_mc"] = mask.image_mc if mask.image_mc is not None else 0.0
@@ -112,15 +122,12 @@ def summarise(root: Path, ids: list[int], clean: list[dict], faulted: list[dict]
         "caught_by_health": 1.0 - len(fused) / max(len(faulted), 1),
         "mask_ap": mask_ap(root, ids, faulted),
         "bad_detections": bad,
-        "bad_passed_service": sum(r["bad_passed_service"] for r in faulted) / max(bad, 1),
-        "bad_passed_mc": sum(r["bad_passed_mc"] for r in fused) / max(bad, 1),
-        "good_blocked_service": sum(r["good_blocked_service"] for r in faulted) / max(good, 1),
-        # Degraded frames get no MC: the MC policy blocks all their objects, as the service does.
-        "good_blocked_mc": (
-            sum(r["good_blocked_mc"] for r in fused)
-            + sum(r["good"] for r in faulted if not r["fused"])
-        )
-        / max(good, 1),
+        **{
+            f"{kind}_{policy}": sum(r[f"{kind}_{policy}"] for r in faulted) / max(total, 1)
+            for policy in POLICIES
+            if f"bad_passed_{policy}" in faulted[0]
+            for kind, total in (("bad_passed", bad), ("good_blocked", good))
+        },
         "auroc_image_mc": separation(clean, fused, "image_mc"),
         "auroc_modality_mc": separation(clean, fused, f"s_{m.value}"),
         "auroc_confidence": separation([r for r in clean if r["fused"]], fused, "mean_confidence"),
@@ -141,6 +148,10 @@ def sweep(
 
     dataset = BinPickingDataset(root, limit=limit)
     params = default_params(settings, model.info.score_threshold)
+    served = pick_policy(params, settings, risk)
+    policies = {
+        p: replace(served, safety_policy=p) for p in POLICIES if p == "mc" or risk is not None
+    }
     truth: dict[int, list[dict]] = dataset.annotations
     ids = [im["id"] for im in dataset.images]
     records: dict[tuple[str, float], list[dict]] = defaultdict(list)
@@ -153,9 +164,7 @@ def sweep(
             result = run_segment(
                 model, settings, params, *scene_bytes(scene), f"sweep-{index}", risk
             )
-            records[(name, severity)].append(
-                frame_record(result, truth[ids[index]], settings.mc_mask_threshold)
-            )
+            records[(name, severity)].append(frame_record(result, truth[ids[index]], policies))
     clean = records[("clean", 0.0)]
     out: dict[str, Any] = {
         "data": str(root),
