@@ -120,12 +120,12 @@ On the fit split ({fit_detections} detections, {fit_bad:.0%} bad), out of fold, 
 its best mask IoU with ground truth is below 0.5.
 
 | split | detections (bad) | AUROC risk | AUROC confidence | AUROC mask MC | risk gain [95% CI] \
-| bad flagged | good flagged | MC policy: bad / good flagged | ECE |
-|---|---|---|---|---|---|---|---|---|---|
+| bad flagged | good flagged | frames guarded | MC policy: bad / good flagged | ECE |
+|---|---|---|---|---|---|---|---|---|---|---|
 {rows}"""
 PICK_RISK_ROW = (
     "| {split} | {detections} ({bad:.0%}) | {risk:.3f} | {confidence:.3f} | {mc:.3f} | "
-    "{gain:+.3f} [{lo:+.3f}, {hi:+.3f}] vs {baseline} | {caught:.0%} | {good:.0%} | "
+    "{gain:+.3f} [{lo:+.3f}, {hi:+.3f}] vs {baseline} | {caught:.0%} | {good:.0%} | {guarded} | "
     "{mc_caught:.0%} / {mc_good:.0%} | {ece:.3f} |"
 )
 
@@ -338,6 +338,7 @@ def _pick_risk_md(risk: dict[str, Any] | None) -> str:
                 mc_caught=r["mc_policy_at_threshold"]["bad_flagged"],
                 mc_good=r["mc_policy_at_threshold"]["good_flagged"],
                 ece=r["ece"],
+                guarded="-" if r.get("frames_guarded") is None else f"{r['frames_guarded']:.0%}",
             )
         )
     fit = risk["fit"]

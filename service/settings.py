@@ -41,13 +41,14 @@ class Settings(BaseSettings):
     # Detections below this take no part in the response or MC; `mmrnet eval` uses the same
     # default, so offline MC figures describe what the service returns. None: the model's own.
     score_threshold: float | None = Field(0.5, ge=0, le=1)
-    # With both modalities: "mc" (default) judges each object by the MC thresholds below, the
-    # paper's rule; "risk" by its calibrated pick risk against the operating point fitted with
-    # the model (its <model>.risk.json). Both operating points come from one rule on val-novel.
-    # For model 0.4.2 the risk blocks fewer good picks on unseen splits (31% against 52% on
-    # test-novel), but under silent sensor faults it passes more bad detections (19% against 0%
-    # with depth 12 px off RGB): opt-in until its fit sees faulted frames. docs/api.md.
-    safety_policy: Literal["risk", "mc"] = "mc"
+    # With both modalities: "risk" (default) judges each object by its calibrated pick risk
+    # against the operating point fitted with the model (its <model>.risk.json), behind the
+    # risk file's frame guard on image mask MC; "mc" by the MC thresholds below, the paper's
+    # rule. Both operating points come from one rule on val-novel. For model 0.4.2 on
+    # test-novel the risk blocks 31% of good picks against 52%, catching 88% of bad against
+    # 94%; under silent faults (docs/study/silent_faults.md) it passes 7% of bad with a depth
+    # fault and 14% with an RGB fault (13% clean), the MC rule 2-4%. docs/api.md.
+    safety_policy: Literal["risk", "mc"] = "risk"
     # The risk model; None = beside the ONNX model as <model stem>.risk.json.
     risk_path: Path | None = None
     # From docs/study/report.md (model 0.4.2): the lowest threshold that flags >= 90% of bad

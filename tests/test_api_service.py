@@ -23,6 +23,9 @@ def test_model_info(client) -> None:
     assert {"fused_boxes", "rgb_masks", "depth_scores"} <= set(body["outputs"])
     assert body["input_height"] > 0 and body["ready"] is True
     assert 0 <= body["thresholds"]["score"] <= 1
+    # The default policy, and the bundled risk file's operating point and frame guard.
+    assert body["thresholds"]["safety_policy"] == "risk"
+    assert 0 < body["thresholds"]["risk"] < 1 and 0 < body["thresholds"]["image_mc"] < 1
 
 
 def test_metrics_change_as_requests_arrive(client, scene_files) -> None:

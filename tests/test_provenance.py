@@ -28,7 +28,7 @@ def test_v1_model_reports_the_cards_figures(
     assert body["ready"] and body["card"]["version"] == card["version"]
     assert body["card"]["training_steps"] == card["training"]["steps"]
     assert body["card"]["mask_ap"], "the card's evaluation is reported"
-    assert body["thresholds"]["safety_policy"] == "mc"  # the default
+    assert body["thresholds"]["safety_policy"] == "risk"  # the default
     assert 0 < body["thresholds"]["risk"] < 1
 
 

@@ -10,6 +10,7 @@ import pytest
 
 pytest.importorskip("sklearn")
 
+from model_export.data.dataset import BinPickingDataset
 from model_export.evaluation import GOOD_IOU
 from model_export.risk.collect import best_ious, collect, default_params
 from model_export.risk.report import render_sweep
@@ -18,6 +19,7 @@ from model_export.risk.silent_faults import (
     RISK_FIT_FAULTS,
     SILENT_FAULTS,
     FaultMix,
+    scene_bytes,
 )
 from model_export.risk.sweep import sweep
 from service.dataplane.segment import run_segment
@@ -67,10 +69,12 @@ def test_collect_sends_faulted_scenes_through_the_service(served) -> None:
     clean = collect(model, SAMPLE, settings, progress=False)
     assert len(clean.bad) >= 5, "the bundled model should find the sample's objects"
     assert not clean.faulted.any()
-    # share 0 is the clean split, byte for byte.
-    assert np.array_equal(
+    # share 0 sends the stored files (onnxruntime's threaded sums vary by ~1e-10 run to run).
+    np.testing.assert_allclose(
         collect(model, SAMPLE, settings, progress=False, faults=FaultMix(0.0)).features,
         clean.features,
+        rtol=1e-7,
+        atol=1e-8,
     )
 
     worst = next(
@@ -119,3 +123,28 @@ def test_fault_sweep_measures_both_policies_and_marks_held_out_faults(served, tm
     for name in HELD_OUT_OF_RISK_FIT:
         assert f"| {name}* |" in table
     assert "| depth_shift |" in table and "n/a" not in table.split("| fault |")[1]
+
+
+def test_the_frame_guard_stops_a_frame_with_flying_depth_pixels(served) -> None:
+    """Through the served pipeline, default (risk) policy: a clean frame keeps its pick-safe
+    objects; with every depth edge pixel flying, S_depth collapses and the guard stops them all."""
+    model, _ = served
+    settings = Settings(model_path=model.info.path, intra_op_threads=2)
+    assert settings.safety_policy == "risk"
+    risk = RiskModel.load(settings.resolved_risk_path)
+    assert risk.image_mc_threshold is not None
+    raw = BinPickingDataset(SAMPLE).load_raw(0)
+    params = default_params(settings, model.info.score_threshold)
+    flying = SILENT_FAULTS["depth_flying_pixels"].apply(raw, np.random.default_rng(0), 1.0)
+    results = {
+        name: run_segment(model, settings, params, *scene_bytes(scene), name, risk)
+        for name, scene in (("clean", raw), ("flying", flying))
+    }
+    clean, faulted = results["clean"], results["flying"]
+    assert clean.mc is not None and faulted.mc is not None
+    assert clean.mc.mask.image_mc >= risk.image_mc_threshold
+    assert any(o.pick_safe for o in clean.objects)
+    assert not any("image_mc_below_threshold" in o.reasons for o in clean.objects)
+    assert faulted.mc.mask.image_mc < risk.image_mc_threshold and faulted.objects
+    assert all(o.reasons[0] == "image_mc_below_threshold" for o in faulted.objects)
+    assert faulted.policy.image_mc_threshold == risk.image_mc_threshold

@@ -189,8 +189,10 @@ def _run_serial(job: dict[str, Any], todo: list[int]) -> Iterator[tuple[int, dic
 def _run_pool(
     job: dict[str, Any], todo: list[int], workers: int
 ) -> Iterator[tuple[int, dict[str, float]]]:
-    # fork is cheap and safe here: the parent never connects to pybullet.
-    ctx = mp.get_context("fork" if sys.platform.startswith("linux") else "spawn")
+    # Not fork: a parent that has run OpenCV or onnxruntime threads (a test session, a notebook)
+    # can hand a forked worker a lock held by a thread that does not exist there: the workers
+    # then hang. The fork server is a clean process that forks the workers instead.
+    ctx = mp.get_context("forkserver" if sys.platform.startswith("linux") else "spawn")
     pool = ctx.Pool(workers, initializer=_init_worker, initargs=(job, True))
     try:
         yield from pool.imap_unordered(_render_one, todo, chunksize=1)

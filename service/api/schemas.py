@@ -291,6 +291,7 @@ class ModelResponse(BaseModel):
                 score=s.score_threshold if s.score_threshold is not None else info.score_threshold,
                 safety_policy=s.safety_policy,
                 risk=risk.threshold if risk is not None else None,
+                image_mc=risk.image_mc_threshold if risk is not None else None,
                 mc_mask=s.mc_mask_threshold,
                 mc_box=s.mc_box_threshold,
                 degraded_policy=s.degraded_policy,

@@ -1,9 +1,10 @@
 """Pick safety: why an object is not safe to pick.
 
-With both modalities, one of two policies: ``mc`` (the default, the paper's rule) compares the
-object's mask and box MC with thresholds; ``risk`` compares its calibrated pick risk with the
-model's operating point, behind a frame guard: a frame whose image mask MC falls below the risk
-file's ``image_mc_threshold`` is treated as silently faulty, and none of its objects is safe.
+With both modalities, one of two policies: ``risk`` (the default) compares the object's
+calibrated pick risk with the model's operating point, behind a frame guard: a frame whose image
+mask MC falls below the risk file's ``image_mc_threshold`` is treated as silently faulty, and
+none of its objects is safe; ``mc`` (the paper's rule) compares its mask and box MC with
+thresholds.
 With one modality there is no MC and no risk: the degraded-mode policy decides.
 """
 
