@@ -252,7 +252,7 @@ def _study(tiny: dict[str, Path], out: Path, *extra: str) -> dict:
     rc = main(argv)
     assert (out / "report.md").is_file()
     study = json.loads((out / "study.json").read_text())
-    chosen = (study["reliability"] or {}).get("threshold", {}).get("mc_mask")
+    chosen = (study.get("reliability") or {}).get("threshold", {}).get("mc_mask")
     # --require-service-default: the release stops unless the service serves the chosen value.
     matches = chosen == study["service_default_mc_mask"]
     assert rc == (3 if "--require-service-default" in extra and not matches else 0)
