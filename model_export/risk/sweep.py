@@ -20,7 +20,7 @@ import contextlib
 import io
 import json
 from collections import defaultdict
-from collections.abc import Mapping
+from collections.abc import Iterable, Mapping
 from dataclasses import replace
 from pathlib import Path
 from typing import Any
@@ -114,7 +114,16 @@ def separation(clean: list[dict], faulted: list[dict], key: str) -> float | None
     return float(roc_auc_score(labels, [-p[1] for p in pairs]))
 
 
-def summarise(root: Path, ids: list[int], clean: list[dict], faulted: list[dict], m: Modality):
+def summarise(
+    root: Path,
+    ids: list[int],
+    clean: list[dict],
+    faulted: list[dict],
+    m: Modality,
+    policies: Iterable[str],
+) -> dict[str, Any]:
+    """One fault at one severity (or the clean frames); ``policies``: those the frames were
+    judged by (``frame_record``)."""
     bad = sum(r["bad"] for r in faulted)
     good = sum(r["good"] for r in faulted)
     fused = [r for r in faulted if r["fused"]]
@@ -124,8 +133,7 @@ def summarise(root: Path, ids: list[int], clean: list[dict], faulted: list[dict]
         "bad_detections": bad,
         **{
             f"{kind}_{policy}": sum(r[f"{kind}_{policy}"] for r in faulted) / max(total, 1)
-            for policy in POLICIES
-            if f"bad_passed_{policy}" in faulted[0]
+            for policy in policies
             for kind, total in (("bad_passed", bad), ("good_blocked", good))
         },
         "auroc_image_mc": separation(clean, fused, "image_mc"),
@@ -169,7 +177,8 @@ def sweep(
     out: dict[str, Any] = {
         "data": str(root),
         "scenes": len(dataset),
-        "clean": summarise(root, ids, clean, clean, Modality.RGB) | {"auroc_image_mc": None},
+        "clean": summarise(root, ids, clean, clean, Modality.RGB, policies)
+        | {"auroc_image_mc": None},
         "faults": {},
     }
     for fault in SILENT_FAULTS.values():
@@ -178,7 +187,7 @@ def sweep(
             "in_risk_fit": fault.name not in HELD_OUT_OF_RISK_FIT,
             "severities": {
                 fault.description.format(s=s): summarise(
-                    root, ids, clean, records[(fault.name, s)], fault.modality
+                    root, ids, clean, records[(fault.name, s)], fault.modality, policies
                 )
                 for s in fault.severities
             },
