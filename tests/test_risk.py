@@ -12,6 +12,7 @@ pytest.importorskip("sklearn")
 from model_export.risk.fit import (
     FRAME_FALSE_ALARM,
     _trees,
+    centred_isotonic,
     export_trees,
     fit_risk,
     frame_guard,
@@ -69,8 +70,10 @@ def _leaf(tree: Tree, x: np.ndarray) -> np.ndarray:
 def test_fit_calibrates_beats_a_single_feature_and_round_trips_json() -> None:
     x, bad, groups = _synthetic(1600, 1)
     model, oof = fit_risk(x, bad, groups, catch=0.9, seed=0, meta={"data": "synthetic"})
-    # The operating point flags >= 90% of bad detections on the out-of-fold risks it was set on.
-    assert flag_rates(bad, oof >= model.threshold)["bad_flagged"] >= 0.9
+    # With the frame guard, the operating point flags >= 90% of bad detections on the
+    # out-of-fold risks it was set on.
+    guarded = x[:, FEATURES.index("image_mc_mask")] < model.image_mc_threshold
+    assert flag_rates(bad, (oof >= model.threshold) | guarded)["bad_flagged"] >= 0.9
     test_x, test_bad, test_groups = _synthetic(1600, 2)
     risk = RiskModel.from_json(json.loads(json.dumps(model.to_json()))).risk(test_x)
     assert np.array_equal(risk, model.risk(test_x))
@@ -80,6 +83,26 @@ def test_fit_calibrates_beats_a_single_feature_and_round_trips_json() -> None:
     gain, lo, hi = bootstrap_auroc_gain(test_bad, risk, -score, test_groups, rounds=200)
     assert lo > 0 and lo <= gain <= hi
     assert expected_calibration_error(test_bad, risk) < 0.08
+
+
+def test_centred_calibration_keeps_the_order_and_the_isotonic_rates() -> None:
+    from sklearn.isotonic import IsotonicRegression
+
+    rng = np.random.default_rng(4)
+    raw = rng.random(4000)
+    bad = rng.random(4000) < raw**2
+    cx, cy = centred_isotonic(raw, bad)
+    assert np.all(np.diff(cx) > 0) and np.all(np.diff(cy) > 0)
+    risk = np.interp(raw, cx, cy)
+    # Strictly increasing between the ends: no two detections tie unless their raw values do
+    # (plain isotonic steps put hundreds at one value, where an operating point flags all).
+    inside = (raw > cx[0]) & (raw < cx[-1])
+    assert len(np.unique(risk[inside])) == inside.sum()
+    steps = IsotonicRegression(y_min=0.0, y_max=1.0).fit(raw, bad).predict(raw)
+    assert len(np.unique(steps)) < inside.sum() / 20
+    # Each flat step becomes one point at its mean: the risks still average to the bad rate.
+    assert risk.mean() == pytest.approx(bad.mean(), abs=0.01)
+    assert expected_calibration_error(bad, risk) < 0.03
 
 
 def test_operating_point_flags_the_asked_share_of_bad() -> None:

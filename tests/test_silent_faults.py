@@ -21,7 +21,7 @@ from model_export.risk.silent_faults import (
     FaultMix,
     scene_bytes,
 )
-from model_export.risk.sweep import sweep
+from model_export.risk.sweep import HARMLESS_AP, SEPARATES, sweep, verdict
 from service.dataplane.segment import run_segment
 from service.inference.session import OnnxModel
 from service.perception.risk import RiskModel
@@ -123,6 +123,35 @@ def test_fault_sweep_measures_both_policies_and_marks_held_out_faults(served, tm
     for name in HELD_OUT_OF_RISK_FIT:
         assert f"| {name}* |" in table
     assert "| depth_shift |" in table and "n/a" not in table.split("| fault |")[1]
+    # Every family gets a verdict sentence, with its note where it has one.
+    verdicts = table.split("## What MC separates")[1]
+    for name, fault in SILENT_FAULTS.items():
+        assert f"- **{name}**: " in verdicts and fault.note in verdicts
+
+
+def _family(image_mc: float, s_m: float, confidence: float, ap: float) -> dict:
+    weak = {"auroc_image_mc": 0.5, "auroc_modality_mc": 0.5, "auroc_confidence": 0.5}
+    strongest = {
+        "auroc_image_mc": image_mc,
+        "auroc_modality_mc": s_m,
+        "auroc_confidence": confidence,
+        "mask_ap": ap,
+    }
+    return {"severities": {"mild": {**weak, "mask_ap": 44.0}, "strong": strongest}}
+
+
+def test_verdict_judges_the_strongest_severity_by_the_better_mc_signal() -> None:
+    clean_ap = 44.0
+    separated = verdict(_family(0.60, 0.80, 0.60, 30.0), clean_ap)
+    assert separated["kind"] == "separated" and separated["signal"] == "S_m"
+    assert separated["severity"] == "strong"
+    assert separated["margin_over_confidence"] == pytest.approx(0.20)
+    # Just under the bar, the AP it costs decides between harmless and missed.
+    under = 0.60 + SEPARATES - 0.01
+    assert verdict(_family(under, 0.5, 0.60, clean_ap - 1.0), clean_ap)["kind"] == "harmless"
+    missed = verdict(_family(under, 0.5, 0.60, clean_ap - HARMLESS_AP - 1.0), clean_ap)
+    assert missed["kind"] == "missed" and missed["signal"] == "image MC"
+    assert missed["mask_ap_cost"] == pytest.approx(HARMLESS_AP + 1.0)
 
 
 def test_the_frame_guard_stops_a_frame_with_flying_depth_pixels(served) -> None:

@@ -3,6 +3,17 @@ operating point.
 
 Detections of one image share a scene, so every split of the data is by image (GroupKFold):
 the calibration is fitted on out-of-fold predictions, never on what the trees were fitted on.
+The calibration is centred (each flat step of the isotonic fit collapsed to one point, straight
+lines between them), so it keeps the trees' order: plain isotonic steps tie hundreds of
+detections at one risk, and an operating point inside a tie flags all of them (on model 0.4.2's
+test-novel, 29% of good detections flagged at 85% of bad, against 25% for the trees' own order).
+
+Tried on model 0.4.2 and not kept (fitted on val-novel, AUROC on test-novel; these trees 0.884,
+confidence 0.862): eleven more features (the unimodal passes' best overlapping scores below the
+request threshold, rival fused detections, mask fragments) 0.884; HistGradientBoosting (600
+iterations) 0.887, with those features 0.889, with mask IoU as a regression target 0.877, fitted
+on clean frames only 0.883; a bag of seeds 0.884; RGB edge and contrast along the mask,
+single-feature AUROC 0.43-0.54.
 
 The frame guard catches what one object's risk cannot: a camera silently wrong over the whole
 frame (measured on model 0.4.2 with depth 12 px off RGB, the risk alone still passed 19% of bad
@@ -64,6 +75,19 @@ def operating_point(
     return float(left[len(left) - min(need, len(left))])
 
 
+def centred_isotonic(raw: np.ndarray, bad: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(x, y) of a strictly increasing calibration of ``raw`` to P(bad): the isotonic fit with
+    each of its flat steps replaced by one point at the mean ``raw`` of the step (centred
+    isotonic regression, Oron and Flournoy 2017); ``np.interp`` joins them and holds the ends."""
+    order = np.argsort(raw, kind="stable")
+    x = np.asarray(raw, np.float64)[order]
+    fitted = IsotonicRegression(y_min=0.0, y_max=1.0).fit_transform(x, bad[order].astype(float))
+    starts = np.flatnonzero(np.r_[True, np.diff(fitted) > 0])
+    sums = np.add.reduceat(x, starts)
+    counts = np.diff(np.r_[starts, len(x)])
+    return sums / counts, fitted[starts]
+
+
 def frame_guard(image_mc: np.ndarray, image_ids: np.ndarray, clean: np.ndarray) -> float:
     """The image mask MC below which only ``FRAME_FALSE_ALARM`` of the clean frames fall."""
     _, first = np.unique(image_ids[clean], return_index=True)
@@ -107,8 +131,8 @@ def fit_risk(
         raise ValueError(f"expected {len(FEATURES)} features, got {x.shape[1]}")
     y = bad.astype(int)
     oof = out_of_fold(x, y, groups, seed)
-    iso = IsotonicRegression(y_min=0.0, y_max=1.0, out_of_bounds="clip").fit(oof, y)
-    oof_risk = iso.predict(oof)
+    calibration_x, calibration_y = centred_isotonic(oof, y)
+    oof_risk = np.interp(oof, calibration_x, calibration_y)
     image_mc = x[:, FEATURES.index("image_mc_mask")]
     clean = np.ones(len(y), bool) if clean is None else clean.astype(bool)
     guard = frame_guard(image_mc, groups, clean)
@@ -119,8 +143,8 @@ def fit_risk(
         init=init,
         learning_rate=TREES["learning_rate"],
         trees=trees,
-        calibration_x=np.asarray(iso.X_thresholds_, np.float64),
-        calibration_y=np.asarray(iso.y_thresholds_, np.float64),
+        calibration_x=calibration_x,
+        calibration_y=calibration_y,
         threshold=threshold,
         meta={
             **meta,

@@ -38,6 +38,42 @@ Clean: mask AP {clean_ap:.1f}; bad passed (risk / MC) {clean_pass}; good blocked
 """
 
 
+VERDICT_HEAD = """
+## What MC separates
+
+At each family's strongest severity: the better of image MC and the faulted modality's S_m,
+against mean confidence. *Separated*: AUROC at least {separates:.2f} above confidence.
+*Harmless*: not separated, and the fault costs less than {harmless:.0f} mask AP there.
+*Missed*: it costs the masks, and MC does not see it.
+
+"""
+
+
+def verdict_line(name: str, fault: dict[str, Any]) -> str:
+    """One family's verdict (``sweep.verdict``) as a sentence, with its note."""
+    v = fault["verdict"]
+    at = f"at {v['severity']}"
+    margin, cost, modality = v["margin_over_confidence"], v["mask_ap_cost"], fault["modality"]
+    if v["kind"] == "separated":
+        text = f"separated {at}: {v['signal']} {margin:+.2f} AUROC over confidence."
+    elif v["kind"] == "harmless":
+        costs = f"costs {cost:.1f} mask AP" if cost >= 0.05 else "costs no mask AP"
+        text = (
+            f"not separated ({margin:+.2f} {at}), but harmless to the masks: it {costs} there, "
+            f"so the {modality}-only pass and the fused output hardly change and there is "
+            "little disagreement to measure."
+        )
+    else:
+        text = (
+            f"**missed**: it costs {cost:.1f} mask AP {at}, yet {v['signal']} is only "
+            f"{margin:+.2f} over confidence. S_m barely moves (AUROC "
+            f"{_f(v['auroc_modality_mc'])}): the {modality}-only pass still agrees with the "
+            "fused output, the two degrading together, and agreement is what MC measures."
+        )
+    note = fault.get("note", "")
+    return f"- **{name}**: {text}" + (f" {note}" if note else "") + "\n"
+
+
 def render_sweep(result: dict[str, Any], out: Path) -> None:
     """OUT.md (a table per fault and severity) and OUT.png (AUROC, MC against confidence)."""
     import matplotlib
@@ -71,6 +107,9 @@ def render_sweep(result: dict[str, Any], out: Path) -> None:
             mc_auc.append(r["auroc_image_mc"] or 0.5)
             sm_auc.append(r["auroc_modality_mc"] or 0.5)
             conf_auc.append(r["auroc_confidence"] or 0.5)
+    rule = result["verdict_rule"]
+    lines.append(VERDICT_HEAD.format(separates=rule["separates"], harmless=rule["harmless_ap"]))
+    lines += [verdict_line(name, fault) for name, fault in result["faults"].items()]
     out.with_suffix(".md").write_text("".join(lines))
     fig, ax = plt.subplots(figsize=(max(10, len(labels) * 0.45), 4.5))
     x = range(len(labels))

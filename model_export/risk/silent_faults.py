@@ -37,6 +37,7 @@ class SilentFault:
     description: str  # with {s} for the severity
     severities: tuple[float, ...]
     apply: Apply
+    note: str = ""  # what the sweep's figures cannot show about it (in its report)
 
 
 def depth_shift(scene: SceneArrays, rng: np.random.Generator, px: float) -> SceneArrays:
@@ -137,7 +138,15 @@ SILENT_FAULTS: dict[str, SilentFault] = {
         SilentFault(
             "depth_shift", Modality.DEPTH, "depth {s:g} px off RGB", (2, 6, 12), depth_shift
         ),
-        SilentFault("depth_scale", Modality.DEPTH, "depth x{s:g}", (0.95, 0.9, 0.8), depth_scale),
+        SilentFault(
+            "depth_scale",
+            Modality.DEPTH,
+            "depth x{s:g}",
+            (0.95, 0.9, 0.8),
+            depth_scale,
+            note="It moves every 3D pick point along its ray by the scale error, which no "
+            "mask, and so no MC, shows.",
+        ),
         SilentFault(
             "depth_flying_pixels",
             Modality.DEPTH,
@@ -155,7 +164,14 @@ SILENT_FAULTS: dict[str, SilentFault] = {
             (0.1, 0.2, 0.35),
             lens_covered,
         ),
-        SilentFault("rgb_blur", Modality.RGB, "blur sigma {s:g} px", (1.0, 2.5, 4.0), rgb_blur),
+        SilentFault(
+            "rgb_blur",
+            Modality.RGB,
+            "blur sigma {s:g} px",
+            (1.0, 2.5, 4.0),
+            rgb_blur,
+            note="A sharpness measure of the RGB frame would see it; the health check has none.",
+        ),
         SilentFault("rgb_glare", Modality.RGB, "{s:g} glare patches", (1, 3, 6), rgb_glare),
         SilentFault(
             "rgb_colour_cast",

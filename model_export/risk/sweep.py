@@ -39,6 +39,13 @@ from service.perception.risk import RiskModel
 from service.settings import Settings
 
 POLICIES = ("risk", "mc")  # both safety policies, whichever the service defaults to
+# What "MC separates a fault" means: at the family's strongest severity, image MC or the faulted
+# modality's S_m tells faulted frames from clean ones with an AUROC this far above mean
+# confidence (the bar of the silent-fault issue).
+SEPARATES = 0.10
+# A fault that costs less fused mask AP than this at its strongest leaves the masks nearly as
+# they were: there is little for the passes to disagree on, and little harm in passing it.
+HARMLESS_AP = 3.0
 
 
 def frame_record(
@@ -142,6 +149,27 @@ def summarise(
     }
 
 
+def verdict(family: Mapping[str, Any], clean_ap: float) -> dict[str, Any]:
+    """Whether MC separates one fault family, judged at its strongest (last) severity:
+    ``separated``, ``harmless`` (not separated, but it costs < ``HARMLESS_AP`` mask AP) or
+    ``missed`` (it costs the masks and MC does not see it)."""
+    severity, r = list(family["severities"].items())[-1]
+    signals = {"image MC": r["auroc_image_mc"], "S_m": r["auroc_modality_mc"]}
+    signal = max(signals, key=lambda k: signals[k] or 0.0)
+    margin = (signals[signal] or 0.5) - (r["auroc_confidence"] or 0.5)
+    ap_cost = clean_ap - r["mask_ap"]
+    harm = "harmless" if ap_cost < HARMLESS_AP else "missed"
+    kind = "separated" if margin >= SEPARATES else harm
+    return {
+        "kind": kind,
+        "severity": severity,
+        "signal": signal,
+        "auroc_modality_mc": r["auroc_modality_mc"],
+        "margin_over_confidence": margin,
+        "mask_ap_cost": ap_cost,
+    }
+
+
 def sweep(
     model: SegmentationModel,
     risk: RiskModel | None,
@@ -179,12 +207,14 @@ def sweep(
         "scenes": len(dataset),
         "clean": summarise(root, ids, clean, clean, Modality.RGB, policies)
         | {"auroc_image_mc": None},
+        "verdict_rule": {"separates": SEPARATES, "harmless_ap": HARMLESS_AP},
         "faults": {},
     }
     for fault in SILENT_FAULTS.values():
         out["faults"][fault.name] = {
             "modality": fault.modality.value,
             "in_risk_fit": fault.name not in HELD_OUT_OF_RISK_FIT,
+            "note": fault.note,
             "severities": {
                 fault.description.format(s=s): summarise(
                     root, ids, clean, records[(fault.name, s)], fault.modality, policies
@@ -192,6 +222,9 @@ def sweep(
                 for s in fault.severities
             },
         }
+        out["faults"][fault.name]["verdict"] = verdict(
+            out["faults"][fault.name], out["clean"]["mask_ap"]
+        )
     return out
 
 
