@@ -12,7 +12,7 @@ pytest.importorskip("sklearn")
 
 from model_export.data.dataset import BinPickingDataset
 from model_export.evaluation import GOOD_IOU
-from model_export.risk.collect import best_ious, collect, default_params
+from model_export.risk.collect import best_ious, collect
 from model_export.risk.report import render_sweep
 from model_export.risk.silent_faults import (
     HELD_OUT_OF_RISK_FIT,
@@ -22,6 +22,7 @@ from model_export.risk.silent_faults import (
     scene_bytes,
 )
 from model_export.risk.sweep import HARMLESS_AP, SEPARATES, sweep, verdict
+from service.dataplane.result import SegmentParams
 from service.dataplane.segment import run_segment
 from service.inference.session import OnnxModel
 from service.perception.risk import RiskModel
@@ -109,7 +110,7 @@ def test_fault_sweep_measures_both_policies_and_marks_held_out_faults(served, tm
     served_result = run_segment(
         model,
         settings,
-        default_params(settings, model.info.score_threshold),
+        SegmentParams.defaults(settings, model.info.score_threshold),
         (SAMPLE / "rgb.png").read_bytes(),
         (SAMPLE / "depth.png").read_bytes(),
         "test",
@@ -163,7 +164,7 @@ def test_the_frame_guard_stops_a_frame_with_flying_depth_pixels(served) -> None:
     risk = RiskModel.load(settings.resolved_risk_path)
     assert risk.image_mc_threshold is not None
     raw = BinPickingDataset(SAMPLE).load_raw(0)
-    params = default_params(settings, model.info.score_threshold)
+    params = SegmentParams.defaults(settings, model.info.score_threshold)
     flying = SILENT_FAULTS["depth_flying_pixels"].apply(raw, np.random.default_rng(0), 1.0)
     results = {
         name: run_segment(model, settings, params, *scene_bytes(scene), name, risk)

@@ -84,9 +84,11 @@ def policy_flags(model: RiskModel, x: np.ndarray, risk: np.ndarray) -> np.ndarra
 
 def guarded_share(model: RiskModel, evidence: Evidence) -> float | None:
     """Share of a split's frames (with fused detections) that the frame guard stops."""
+    from model_export.risk.fit import one_row_per_frame
+
     if model.image_mc_threshold is None:
         return None
-    _, first = np.unique(evidence.image_ids, return_index=True)
+    first = one_row_per_frame(evidence.image_ids)
     return float((evidence.column("image_mc_mask")[first] < model.image_mc_threshold).mean())
 
 

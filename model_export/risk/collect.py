@@ -46,18 +46,6 @@ class Evidence:
         return cls(*(np.concatenate([getattr(p, f) for p in parts]) for f in fields))
 
 
-def default_params(settings: Settings, model_threshold: float) -> SegmentParams:
-    """The parameters of a request that sets none of its own."""
-    threshold = settings.score_threshold
-    return SegmentParams(
-        score_threshold=model_threshold if threshold is None else threshold,
-        mc_mask_threshold=settings.mc_mask_threshold,
-        mc_box_threshold=settings.mc_box_threshold,
-        depth_scale=None,
-        include_unimodal=False,
-    )
-
-
 def best_ious(result: SegmentResult, truth: list[dict]) -> np.ndarray:
     """Best mask IoU of each fused object with any ground-truth mask (0 without truth)."""
     if not result.objects:
@@ -85,7 +73,7 @@ def collect(
     from tqdm import tqdm
 
     dataset = BinPickingDataset(root, limit=limit)
-    params = default_params(settings, model.info.score_threshold)
+    params = SegmentParams.defaults(settings, model.info.score_threshold)
     parts = []
     for index, image in enumerate(
         tqdm(dataset.images, desc=f"risk evidence {root.name}", disable=not progress)

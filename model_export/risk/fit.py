@@ -88,9 +88,15 @@ def centred_isotonic(raw: np.ndarray, bad: np.ndarray) -> tuple[np.ndarray, np.n
     return sums / counts, fitted[starts]
 
 
+def one_row_per_frame(image_ids: np.ndarray) -> np.ndarray:
+    """The index of each frame's first detection: frame-level values (image MC) are repeated on
+    every detection of the frame, and each frame counts once."""
+    return np.unique(image_ids, return_index=True)[1]
+
+
 def frame_guard(image_mc: np.ndarray, image_ids: np.ndarray, clean: np.ndarray) -> float:
     """The image mask MC below which only ``FRAME_FALSE_ALARM`` of the clean frames fall."""
-    _, first = np.unique(image_ids[clean], return_index=True)
+    first = one_row_per_frame(image_ids[clean])
     if not len(first):
         raise ValueError("no clean frames to choose the frame guard on")
     return float(np.quantile(image_mc[clean][first], FRAME_FALSE_ALARM))

@@ -28,11 +28,11 @@ from typing import Any
 import numpy as np
 
 from model_export.evaluation import GOOD_IOU
-from model_export.risk.collect import best_ious, default_params
+from model_export.risk.collect import best_ious
 from model_export.risk.silent_faults import HELD_OUT_OF_RISK_FIT, SILENT_FAULTS, scene_bytes
 from service.contract import Condition, Modality
 from service.dataplane.model import SegmentationModel
-from service.dataplane.result import SegmentResult
+from service.dataplane.result import SegmentParams, SegmentResult
 from service.dataplane.safety import PickPolicy, decide_safety
 from service.dataplane.segment import pick_policy, run_segment
 from service.perception.risk import RiskModel
@@ -183,7 +183,7 @@ def sweep(
     from model_export.data.dataset import BinPickingDataset
 
     dataset = BinPickingDataset(root, limit=limit)
-    params = default_params(settings, model.info.score_threshold)
+    params = SegmentParams.defaults(settings, model.info.score_threshold)
     served = pick_policy(params, settings, risk)
     policies = {
         p: replace(served, safety_policy=p) for p in POLICIES if p == "mc" or risk is not None

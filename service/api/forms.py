@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import math
 from contextlib import aclosing
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 from starlette.datastructures import UploadFile
 from starlette.formparsers import MultiPartException, MultiPartParser
@@ -123,34 +123,25 @@ async def parse_segment_form(
     finally:
         await form.close()
 
-    mc_mask = (
-        _float("mc_threshold", text["mc_threshold"], 0, 1)
-        if text["mc_threshold"] is not None
-        else settings.mc_mask_threshold
-    )
     flag = (text["include_unimodal"] or "").lower()
     if flag not in _TRUE | _FALSE:
         raise UnprocessableInputError(
             f"include_unimodal: {flag!r} is not true/false", code="invalid_field"
         )
-    params = SegmentParams(
-        score_threshold=(
-            _float("score_threshold", text["score_threshold"], 0, 1)
-            if text["score_threshold"] is not None
-            else settings.score_threshold
-            if settings.score_threshold is not None
-            else model_threshold
-        ),
-        mc_mask_threshold=mc_mask,
-        mc_box_threshold=(
-            _float("mc_box_threshold", text["mc_box_threshold"], 0, 1)
-            if text["mc_box_threshold"] is not None
-            else settings.mc_box_threshold
-        ),
+    defaults = SegmentParams.defaults(settings, model_threshold)
+
+    def share(name: str, default: float) -> float:
+        """A threshold in [0, 1] from the form, or ``default`` when not sent."""
+        return default if text[name] is None else _float(name, text[name], 0, 1)
+
+    depth_scale = text["depth_scale"]
+    params = replace(
+        defaults,
+        score_threshold=share("score_threshold", defaults.score_threshold),
+        mc_mask_threshold=share("mc_threshold", defaults.mc_mask_threshold),
+        mc_box_threshold=share("mc_box_threshold", defaults.mc_box_threshold),
         depth_scale=(
-            _float("depth_scale", text["depth_scale"], 0, 1e3, lo_open=True)
-            if text["depth_scale"] is not None
-            else None
+            None if depth_scale is None else _float("depth_scale", depth_scale, 0, 1e3, True)
         ),
         include_unimodal=flag in _TRUE,
         # Calibration (docs/api.md, "3D per object"); an empty field means "not sent".

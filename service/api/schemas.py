@@ -15,6 +15,7 @@ from service.contract import Condition, Modality
 from service.dataplane import postprocess
 from service.dataplane.result import ObjectResult, SegmentParams, SegmentResult, Verdict
 from service.dataplane.safety import DegradedPolicy, PickPolicy, SafetyPolicy
+from service.dataplane.segment import pick_policy
 from service.dataplane.window import WindowEntry
 from service.inference.session import ModelInfo
 from service.perception.consistency import MCScores
@@ -194,6 +195,11 @@ class PickThresholds(BaseModel):
 class Thresholds(PickThresholds):
     depth_scale: float | None
 
+    @classmethod
+    def of(cls, params: SegmentParams, policy: PickPolicy) -> Self:
+        pick = PickThresholds.of(params, policy)
+        return cls(**pick.model_dump(), depth_scale=params.depth_scale)
+
 
 class SegmentResponse(BaseModel):
     request_id: str
@@ -218,14 +224,13 @@ class SegmentResponse(BaseModel):
         without it (the body is built before the request's wall time is known) it stays empty
         until the route sets it."""
         r, p = result, result.params
-        pick = PickThresholds.of(p, r.policy)
         return cls(
             request_id=r.request_id,
             model=ModelRef.of(r.model),
             image=ImageSize(width=r.width, height=r.height),
             mode=r.mode,
             health=ModalityHealth.of(r.health),
-            thresholds=Thresholds(**pick.model_dump(), depth_scale=p.depth_scale),
+            thresholds=Thresholds.of(p, r.policy),
             camera=Camera.of(r.calibration),
             geometry_unavailable=r.geometry_unavailable,
             image_mc=ImageMC.of(r.mc),
@@ -275,6 +280,7 @@ class ModelResponse(BaseModel):
         card: dict[str, Any] | None = None,
     ) -> Self:
         """What is loaded, the default thresholds in force and the card's figures."""
+        defaults = SegmentParams.defaults(s, info.score_threshold)
         return cls(
             name=info.name,
             version=info.version,
@@ -287,16 +293,7 @@ class ModelResponse(BaseModel):
             inputs=info.inputs,
             outputs=info.outputs,
             preprocessing=info.preprocessing.to_dict(),
-            thresholds=Thresholds(
-                score=s.score_threshold if s.score_threshold is not None else info.score_threshold,
-                safety_policy=s.safety_policy,
-                risk=risk.threshold if risk is not None else None,
-                image_mc=risk.image_mc_threshold if risk is not None else None,
-                mc_mask=s.mc_mask_threshold,
-                mc_box=s.mc_box_threshold,
-                degraded_policy=s.degraded_policy,
-                depth_scale=None,
-            ),
+            thresholds=Thresholds.of(defaults, pick_policy(defaults, s, risk)),
             ready=ready,
             card=card,
         )

@@ -16,6 +16,7 @@ from service.perception.calibration import Intrinsics
 from service.perception.consistency import RLE, MCScores
 from service.perception.geometry import ObjectGeometry
 from service.perception.sensor_health import Health
+from service.settings import Settings
 
 
 @dataclass(frozen=True)
@@ -30,6 +31,19 @@ class SegmentParams:
     # The request's own calibration (form fields), already parsed; None: the settings'.
     intrinsics: Intrinsics | None = None
     camera_to_robot: tuple[tuple[float, ...], ...] | None = None  # 4x4 rows, rigid
+
+    @classmethod
+    def defaults(cls, settings: Settings, model_threshold: float) -> SegmentParams:
+        """The parameters of a request that sets none of its own: the settings', with the
+        model's own score threshold where the settings have none."""
+        threshold = settings.score_threshold
+        return cls(
+            score_threshold=model_threshold if threshold is None else threshold,
+            mc_mask_threshold=settings.mc_mask_threshold,
+            mc_box_threshold=settings.mc_box_threshold,
+            depth_scale=None,
+            include_unimodal=False,
+        )
 
 
 # How an object is drawn and listed: pick-safe, unsafe by the multimodal check, or judged by
