@@ -12,8 +12,9 @@ Tried on model 0.4.2 and not kept (fitted on val-novel, AUROC on test-novel; the
 confidence 0.862): eleven more features (the unimodal passes' best overlapping scores below the
 request threshold, rival fused detections, mask fragments) 0.884; HistGradientBoosting (600
 iterations) 0.887, with those features 0.889, with mask IoU as a regression target 0.877, fitted
-on clean frames only 0.883; a bag of seeds 0.884; RGB edge and contrast along the mask,
-single-feature AUROC 0.43-0.54.
+on clean frames only 0.883; a bag of seeds 0.884; twice the fit data (3,000 val-novel scenes)
+0.885, with 300 trees of depth 4 0.887 (a quarter of it gave 0.876, half 0.880: the curve has
+flattened); RGB edge and contrast along the mask, single-feature AUROC 0.43-0.54.
 
 The frame guard catches what one object's risk cannot: a camera silently wrong over the whole
 frame (measured on model 0.4.2 with depth 12 px off RGB, the risk alone still passed 19% of bad
