@@ -46,8 +46,8 @@ class Settings(BaseSettings):
     # risk file's frame guard on image mask MC; "mc" by the MC thresholds below, the paper's
     # rule. Both operating points come from one rule on val-novel. For model 0.4.2 on
     # test-novel the risk blocks 31% of good picks against 52%, catching 88% of bad against
-    # 94%; under silent faults (docs/study/silent_faults.md) it passes 7% of bad with a depth
-    # fault and 14% with an RGB fault (13% clean), the MC rule 2-4%. docs/api.md.
+    # 94%; under silent faults (docs/study/silent_faults.md) it passes 4% of bad with a depth
+    # fault and 10% with an RGB fault (9% clean), the MC rule 2-3%. docs/api.md.
     safety_policy: Literal["risk", "mc"] = "risk"
     # The risk model; None = beside the ONNX model as <model stem>.risk.json.
     risk_path: Path | None = None

@@ -154,9 +154,13 @@ def verdict(family: Mapping[str, Any], clean_ap: float) -> dict[str, Any]:
     ``separated``, ``harmless`` (not separated, but it costs < ``HARMLESS_AP`` mask AP) or
     ``missed`` (it costs the masks and MC does not see it)."""
     severity, r = list(family["severities"].items())[-1]
-    signals = {"image MC": r["auroc_image_mc"], "S_m": r["auroc_modality_mc"]}
-    signal = max(signals, key=lambda k: signals[k] or 0.0)
-    margin = (signals[signal] or 0.5) - (r["auroc_confidence"] or 0.5)
+
+    def auroc(key: str) -> float:  # no AUROC (one class of frames only): chance
+        return 0.5 if r[key] is None else r[key]
+
+    signals = {"image MC": auroc("auroc_image_mc"), "S_m": auroc("auroc_modality_mc")}
+    signal = max(signals, key=signals.__getitem__)
+    margin = signals[signal] - auroc("auroc_confidence")
     ap_cost = clean_ap - r["mask_ap"]
     harm = "harmless" if ap_cost < HARMLESS_AP else "missed"
     kind = "separated" if margin >= SEPARATES else harm
@@ -211,7 +215,7 @@ def sweep(
         "faults": {},
     }
     for fault in SILENT_FAULTS.values():
-        out["faults"][fault.name] = {
+        family: dict[str, Any] = {
             "modality": fault.modality.value,
             "in_risk_fit": fault.name not in HELD_OUT_OF_RISK_FIT,
             "note": fault.note,
@@ -222,9 +226,8 @@ def sweep(
                 for s in fault.severities
             },
         }
-        out["faults"][fault.name]["verdict"] = verdict(
-            out["faults"][fault.name], out["clean"]["mask_ap"]
-        )
+        family["verdict"] = verdict(family, out["clean"]["mask_ap"])
+        out["faults"][fault.name] = family
     return out
 
 
