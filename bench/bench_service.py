@@ -6,12 +6,15 @@
 2. MC computation (box + mask, two modalities) at 50 fused objects.
 3. Requests/s at saturation through real HTTP (uvicorn, one worker) vs the raw model's rate
    in the same configuration (goal >= 0.9), with one 2-thread pipeline and with two 1-thread
-   pipelines; and what one HTTP round trip adds to the pipeline's own time.
+   pipelines, in alternating rounds (bench/_saturation.py); the CPU a served request and a raw
+   run each cost, and the ceiling their ratio sets; and what one HTTP round trip adds to the
+   pipeline's own time.
 4. The 3D step (centroid, extent, pick point per object, pick order) as a share of a fused
    request's server time at 480x640 with 20 objects (goal <= 5%): its own stage time, and the
    request with intrinsics against the same request without (3D off), interleaved.
 
     .venv/bin/python bench/bench_service.py [--model models/mmrnet_default.onnx] [--seconds 15]
+        [--rounds 3]
     .venv/bin/python bench/bench_service.py --only-3d     # section 4 alone
 """
 
@@ -21,12 +24,9 @@ import argparse
 import functools
 import os
 import statistics
-import subprocess
 import sys
-import threading
 import time
-from collections.abc import Callable, Iterator
-from contextlib import contextmanager
+from collections.abc import Callable
 from pathlib import Path
 
 import cv2
@@ -35,6 +35,7 @@ import numpy as np
 REPO = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(REPO))
 
+from _saturation import http_round_trip, saturation_rounds, serving  # noqa: E402
 from _timing import machine  # noqa: E402
 
 from service.api.schemas import SegmentResponse  # noqa: E402
@@ -293,120 +294,6 @@ def bench_mc(n: int, reps: int) -> tuple[float, float]:
     return statistics.median(encode) * 1e3, statistics.median(score) * 1e3
 
 
-def raw_model_rate(model_path: Path, threads: int, concurrency: int, seconds: float) -> float:
-    """Model runs/s with ``concurrency`` calls at once into one session of ``threads`` intra-op
-    threads: what the service's MMRNET_MAX_CONCURRENCY x MMRNET_INTRA_OP_THREADS can reach
-    with nothing but the model to do."""
-    model = OnnxModel(model_path, intra_op_threads=threads)
-    model.warmup(1)
-    h, w = model.info.input_height, model.info.input_width
-    rng = np.random.default_rng(0)
-    rgb = rng.standard_normal((3, h, w), dtype=np.float32)
-    depth = rng.random((h, w), dtype=np.float32)
-    runs = [0] * concurrency
-    stop = time.perf_counter() + seconds
-
-    def worker(k: int) -> None:
-        while time.perf_counter() < stop:
-            model.run(rgb, depth, (1.0, 1.0))
-            runs[k] += 1
-
-    t0 = time.perf_counter()
-    ts = [threading.Thread(target=worker, args=(k,)) for k in range(concurrency)]
-    for t in ts:
-        t.start()
-    for t in ts:
-        t.join()
-    return sum(runs) / (time.perf_counter() - t0)
-
-
-@contextmanager
-def serving(model_path: Path, threads: int, concurrency: int, queue: int) -> Iterator[str]:
-    """A real service (``mmrnet serve``, uvicorn, one worker) on localhost; yields its URL."""
-    import httpx
-
-    port = 18765
-    env = {
-        **os.environ,
-        "MMRNET_MODEL_PATH": str(model_path),
-        "MMRNET_PORT": str(port),
-        "MMRNET_HOST": "127.0.0.1",
-        "MMRNET_INTRA_OP_THREADS": str(threads),
-        "MMRNET_MAX_CONCURRENCY": str(concurrency),
-        "MMRNET_MAX_QUEUE": str(queue),
-        "MMRNET_LOG_LEVEL": "warning",
-    }
-    proc = subprocess.Popen([sys.executable, "-m", "service.cli", "serve"], cwd=REPO, env=env)
-    base = f"http://127.0.0.1:{port}"
-    try:
-        deadline = time.time() + 120
-        while time.time() < deadline:
-            try:
-                if httpx.get(base + "/readyz", timeout=1).status_code == 200:
-                    break
-            except httpx.HTTPError:
-                pass
-            time.sleep(0.5)
-        else:
-            raise RuntimeError("service did not become ready")
-        yield base
-    finally:
-        proc.terminate()
-        proc.wait(timeout=30)
-
-
-def _segment_files() -> dict[str, tuple[str, bytes]]:
-    rgb, depth = load_scene(480, 640)
-    return {"rgb": ("rgb.png", rgb), "depth": ("depth.png", depth)}
-
-
-def http_round_trip(base: str, reps: int) -> tuple[float, float]:
-    """Median ms of one POST /v1/segment at a time (480x640): the client's wall time, and what
-    it adds to the pipeline's own ``timings_ms.total`` (HTTP, multipart, JSON, both sides)."""
-    import httpx
-
-    files = _segment_files()
-    walls, added = [], []
-    with httpx.Client(base_url=base, timeout=30) as c:
-        for i in range(reps + 1):
-            t0 = time.perf_counter()
-            r = c.post("/v1/segment", files=files)
-            wall = (time.perf_counter() - t0) * 1e3
-            r.raise_for_status()
-            if i:  # the first request warms the connection
-                walls.append(wall)
-                added.append(wall - r.json()["timings_ms"]["total"])
-    return statistics.median(walls), statistics.median(added)
-
-
-def http_rate(base: str, seconds: float, clients: int) -> tuple[float, dict]:
-    """Requests/s of POST /v1/segment (480x640) at saturation, ``clients`` at once."""
-    import httpx
-
-    # The multipart body is encoded once: the load generator shares the service's two cores,
-    # so what it spends per request is taken from the service being measured.
-    upload = httpx.Request("POST", f"{base}/v1/segment", files=_segment_files())
-    body, headers = upload.read(), {"content-type": upload.headers["content-type"]}
-    codes: dict[int, int] = {}
-    lock = threading.Lock()
-    stop = time.perf_counter() + seconds
-
-    def worker() -> None:
-        with httpx.Client(base_url=base, timeout=30) as c:
-            while time.perf_counter() < stop:
-                code = c.post("/v1/segment", content=body, headers=headers).status_code
-                with lock:
-                    codes[code] = codes.get(code, 0) + 1
-
-    t0 = time.perf_counter()
-    ts = [threading.Thread(target=worker) for _ in range(clients)]
-    for t in ts:
-        t.start()
-    for t in ts:
-        t.join()
-    return codes.get(200, 0) / (time.perf_counter() - t0), codes
-
-
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--model", type=Path, default=REPO / "models" / "mmrnet_default.onnx")
@@ -414,6 +301,7 @@ def main() -> int:
     ap.add_argument("--reps", type=int, default=10)
     ap.add_argument("--seconds", type=float, default=15.0, help="per throughput measurement")
     ap.add_argument("--clients", type=int, default=4)
+    ap.add_argument("--rounds", type=int, default=3, help="raw/served rounds per configuration")
     ap.add_argument("--only-3d", action="store_true", help="run section 4 alone")
     args = ap.parse_args()
 
@@ -463,30 +351,50 @@ def main() -> int:
 
     geometry = bench_geometry(model, settings, risk, args.reps)
 
+    # The raw model runs on this upload's own tensors, so its heads see the served detections.
+    rgb_bytes, depth_bytes = load_scene(480, 640)
+    frame = rgb_size(rgb_bytes, settings.max_pixels)
+    inputs = (
+        rgb_input(rgb_bytes, frame, settings, info).model_input,
+        depth_input(depth_bytes, frame, settings, None, info).model_input,
+    )
+    files = {"rgb": ("rgb.png", rgb_bytes), "depth": ("depth.png", depth_bytes)}
     del model  # free the cores for the server
     print(f"\n[3] saturation, {args.clients} clients, one uvicorn worker (goal: >= 0.9 of raw)")
     # Latency-first (one pipeline using every thread) vs throughput-first (one pipeline per
     # core, single-threaded): MMRNET_MAX_CONCURRENCY x MMRNET_INTRA_OP_THREADS, each against
-    # the raw model in the same configuration and against the best raw rate.
+    # the raw model in the same configuration, measured in turn.
     configs = ((1, args.threads), (args.threads, 1))
-    raw = {c: raw_model_rate(args.model, c[1], c[0], args.seconds) for c in configs}
-    best = max(raw.values())
-    for (concurrency, threads), rate in raw.items():
-        print(f"    raw model, {concurrency} at once x {threads} threads: {rate:.2f} runs/s")
     for concurrency, threads in configs:
-        with serving(args.model, threads, concurrency, args.clients * 2) as base:
+        name = f"max_concurrency {concurrency} x {threads} intra-op threads"
+        raw_model = OnnxModel(args.model, intra_op_threads=threads)
+        raw_model.warmup(1)
+        with serving(args.model, threads, concurrency, args.clients * 2) as (base, pid):
             if concurrency == 1:
-                wall, added = http_round_trip(base, args.reps)
+                wall, added = http_round_trip(base, files, args.reps)
                 print(
                     f"    one request at a time: {wall:.1f} ms at the client, {added:.1f} ms "
                     "more than the pipeline's timings_ms.total (HTTP, multipart, JSON)"
                 )
-            rps, codes = http_rate(base, args.seconds, args.clients)
-        same = raw[(concurrency, threads)]
+            rounds = saturation_rounds(
+                base, pid, raw_model, concurrency, inputs, files, args.seconds, args.clients,
+                args.rounds,
+            )  # fmt: skip
+        del raw_model
+        print(f"    {name}, {len(rounds)} rounds of raw model then HTTP, {args.seconds:g} s each:")
+        for r in rounds:
+            print(
+                f"      raw {r.raw.per_s:.2f} runs/s ({r.raw.cpu_s * 1e3:.0f} ms CPU a run), "
+                f"served {r.served.per_s:.2f} requests/s (server {r.served.cpu_s * 1e3:.0f} + "
+                f"load generator {r.served.client_cpu_s * 1e3:.0f} ms CPU a request; codes "
+                f"{r.served.codes}): {r.ratio:.2f} of raw, CPU ceiling {r.ceiling:.2f}"
+            )
+        # Both sides fill the cores, so CPU per unit bounds the ratio: what a request spends
+        # beyond the model's run is taken from the model.
         print(
-            f"    HTTP, max_concurrency {concurrency} x {threads} intra-op threads: "
-            f"{rps:6.2f} requests/s = {rps / same:.2f} of the raw model in this configuration, "
-            f"{rps / best:.2f} of the best raw rate (codes {codes})"
+            f"    {name}: served/raw {statistics.median(r.ratio for r in rounds):.2f} "
+            f"(median; goal >= 0.9), the CPU allows "
+            f"{statistics.median(r.ceiling for r in rounds):.2f}"
         )
     print_geometry(geometry, args.reps)
     return 0
