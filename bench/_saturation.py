@@ -10,6 +10,7 @@ the ceiling they set.
 
 from __future__ import annotations
 
+import http.client
 import os
 import resource
 import subprocess
@@ -20,6 +21,7 @@ from collections.abc import Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
+from urllib.parse import urlsplit
 
 import numpy as np
 
@@ -135,20 +137,27 @@ def http_rate(base: str, pid: int, files: dict, seconds: float, clients: int) ->
     the load generator's CPU per answered request."""
     import httpx
 
-    # The multipart body is encoded once: the load generator shares the service's cores, so
-    # what it spends per request is taken from the service being measured.
+    # The load generator shares the service's cores, so what it spends is taken from the
+    # service being measured: the multipart body is encoded once, and each client is a
+    # keep-alive stdlib connection (~1 ms of CPU a request here, against ~11 ms for httpx).
     upload = httpx.Request("POST", f"{base}/v1/segment", files=files)
     body, headers = upload.read(), {"content-type": upload.headers["content-type"]}
+    url = urlsplit(base)
     codes: dict[int, int] = {}
     lock = threading.Lock()
     stop = time.perf_counter() + seconds
 
     def worker() -> None:
-        with httpx.Client(base_url=base, timeout=30) as c:
+        conn = http.client.HTTPConnection(url.hostname or "127.0.0.1", url.port, timeout=30)
+        try:
             while time.perf_counter() < stop:
-                code = c.post("/v1/segment", content=body, headers=headers).status_code
+                conn.request("POST", "/v1/segment", body=body, headers=headers)
+                response = conn.getresponse()
+                response.read()
                 with lock:
-                    codes[code] = codes.get(code, 0) + 1
+                    codes[response.status] = codes.get(response.status, 0) + 1
+        finally:
+            conn.close()
 
     server0, client0, t0 = process_cpu_s(pid), own_cpu_s(), time.perf_counter()
     ts = [threading.Thread(target=worker) for _ in range(clients)]
