@@ -159,6 +159,16 @@ def test_invalid_field_values(client, scene_files, data) -> None:
         ({"intrinsics": '{"fx": 300, "fy": 300, "cx": 160}'}, "invalid_intrinsics", "missing"),
         ({"intrinsics": "300, 300, 900, 100"}, "invalid_intrinsics", "outside the"),
         ({"intrinsics": "fx=300"}, "invalid_intrinsics", "numbers"),
+        # Were 500s: float32 overflow in the 3D step, and an int too large for a float.
+        ({"intrinsics": "1e-38, 1e-38, 159.5, 119.5"}, "invalid_intrinsics", "pixels"),
+        (
+            {
+                "intrinsics": "300, 300, 159.5, 119.5",
+                "camera_to_robot": "[[1,0,0," + "9" * 400 + "],[0,1,0,0],[0,0,1,0],[0,0,0,1]]",
+            },
+            "invalid_camera_to_robot",
+            "finite",
+        ),
         (
             {"intrinsics": "300, 300, 159.5, 119.5", "camera_to_robot": "[[2,0,0,0],[0,2,0,0]]"},
             "invalid_camera_to_robot",
@@ -192,8 +202,30 @@ def test_malformed_multipart(client) -> None:
         content=b"--x\r\nnonsense",
         headers={"content-type": "multipart/form-data; boundary=x"},
     )
-    assert r.status_code in (400, 422)
-    assert "error" in r.json()
+    assert_error(r, 400, "malformed_multipart")
+
+
+@pytest.mark.parametrize("cut", ["before_close", "mid_part"])
+def test_multipart_body_cut_off_before_its_close_delimiter(client, scene_files, cut) -> None:
+    """python-multipart drops an unfinished part silently: an attack found such a body
+    answered 422 no_modality, as if no file had been sent."""
+    body = (
+        b'--XyZ\r\ncontent-disposition: form-data; name="rgb"; filename="rgb.png"\r\n'
+        b"content-type: image/png\r\n\r\n" + scene_files["rgb"]
+    )
+    if cut == "mid_part":
+        body = body[: len(body) // 2]
+    r = client.post(
+        "/v1/segment", content=body, headers={"content-type": "multipart/form-data; boundary=XyZ"}
+    )
+    assert_error(r, 400, "malformed_multipart")
+    assert "--XyZ--" in r.json()["error"]["message"]
+    whole = client.post(
+        "/v1/segment",
+        content=body + b"\r\n--XyZ--\r\n",
+        headers={"content-type": "multipart/form-data; boundary=XyZ"},
+    )
+    assert whole.status_code == (200 if cut == "before_close" else 400), whole.text
 
 
 def test_upload_too_large(make_client, scene_files) -> None:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import re
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
@@ -168,6 +169,13 @@ def test_client_request_id_is_kept(client, scene_files) -> None:
     )
     assert r.json()["request_id"] == "pick-42" and r.headers["x-request-id"] == "pick-42"
     assert client.get("/v1/requests/pick-42").status_code == 200
+
+
+@pytest.mark.parametrize("given", ["has spaces", "x" * 65, "semi;colon"])
+def test_a_malformed_request_id_is_replaced_not_refused(client, given: str) -> None:
+    r = client.get("/v1/model", headers={"X-Request-Id": given})
+    assert r.status_code == 200
+    assert re.fullmatch(r"[0-9a-f]{32}", r.headers["x-request-id"]), r.headers["x-request-id"]
 
 
 def test_dashboard_files(make_client, tmp_path: Path) -> None:

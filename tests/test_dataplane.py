@@ -14,6 +14,7 @@ from api_helpers import png_bytes
 from service.contract import CONDITIONS, Condition, Modality
 from service.dataplane.conditions import DEPTH_UNUSABLE, decide_condition
 from service.dataplane.errors import InputError, NoUsableModalityError, UnusableInputError
+from service.dataplane.geometry import geometry_params, mask_crops
 from service.dataplane.model import SegmentationModel
 from service.dataplane.postprocess import Detections, ObjectMC, consistency, detections_at
 from service.dataplane.result import SegmentParams, SegmentResult
@@ -22,6 +23,7 @@ from service.dataplane.segment import run_segment
 from service.inference.session import ModelInfo, ModelOutput, OnnxModel, PassOutput
 from service.perception.letterbox import Letterbox, resize
 from service.perception.masks import decode_rle
+from service.perception.preprocess import DepthRange
 from service.perception.sensor_health import Health
 from service.settings import Settings
 
@@ -164,6 +166,19 @@ def test_detections_at_maps_boxes_and_masks_to_the_target_size() -> None:
     np.testing.assert_array_equal(d.areas, masks.sum((1, 2)))
     assert not masks[0][:, :4].any() and not masks[0][20:].any()  # inside its box
     assert d.areas[0] >= 0.8 * 20 * 16  # a full mask fills most of the box
+
+
+def test_a_detection_whose_mask_covers_no_pixel_is_dropped_and_the_3d_crops_follow() -> None:
+    """An attack's 4096x1 upload returned an object of area 0: its mask, pasted at the upload
+    size, covered no pixel. It is no object, and the 3D stage's crops skip it too."""
+    p = pass_of([BOX_B, BOX_A, BOX_B], [0.9, 0.8, 0.7])
+    p.masks[0] = 0.0  # the mask head sees nothing in the first box
+    d = detections_at(p, 0.5, MODEL_SIZE)
+    assert d.index.tolist() == [1, 2] and d.scores.tolist() == pytest.approx([0.8, 0.7])
+    assert (d.areas > 0).all() and len(d.rles) == 2
+    gp = geometry_params(Settings(), DepthRange(), W_IN, H_IN)
+    crops = mask_crops(p, d.index, MODEL_SIZE, gp)
+    assert [(x0, y0) for _, x0, y0, _, _ in crops] == [(2, 2), (16, 4)]  # BOX_A, then BOX_B
 
 
 def test_consistency_by_modality() -> None:

@@ -77,10 +77,15 @@ FALLBACK = {
     "greyscale": cv_jpeg(BGR[:, :, 0]),  # 422 rgb_wrong_channels
     "cmyk": simplejpeg.encode_jpeg(np.dstack([RGB, RGB[:, :, :1]]), 90, "CMYK"),  # decodes
     "garbage-in-scan": _garbage_in_scan(bytearray(BASE)),  # decodes, with a libjpeg warning
-    "cut-scan": _cut_scan(bytearray(BASE)),  # decodes the part that is there
     "bad-huffman-table": _bad_huffman_table(bytearray(BASE)),  # 400 rgb_corrupt
     "no-scan": _no_scan(bytearray(BASE)),  # 400 rgb_corrupt
-    "sof-height-doubled": _sof_height_doubled(bytearray(BASE)),  # decodes (rows made up)
+}
+
+# Scans that end before the frame does. OpenCV only warns and fills the rest with grey (an
+# attack on the service found a 3000-byte cut served as a clean frame); they are refused.
+TRUNCATED = {
+    "cut-scan": _cut_scan(bytearray(BASE)),
+    "sof-height-doubled": _sof_height_doubled(bytearray(BASE)),
 }
 
 
@@ -129,6 +134,13 @@ def test_other_jpegs_keep_opencvs_result_code_and_message(name: str, monkeypatch
         assert got == expected
 
 
+@pytest.mark.parametrize("name", TRUNCATED)
+def test_jpeg_whose_scan_ends_early_is_refused(name: str, monkeypatch) -> None:
+    assert isinstance(opencv_only(monkeypatch, TRUNCATED[name]), np.ndarray)  # OpenCV takes it
+    kind, code, message = outcome(TRUNCATED[name])
+    assert (kind, code) == ("CorruptInputError", "rgb_corrupt") and "truncated" in message
+
+
 def test_size_checks_run_before_the_decode(make_client, monkeypatch) -> None:
     """The pixel limit and the truncation check read the header: simplejpeg never sees such
     an upload (a decode here would raise, and answer 500)."""
@@ -149,9 +161,10 @@ def test_size_checks_run_before_the_decode(make_client, monkeypatch) -> None:
         (FALLBACK["bad-huffman-table"], 400, "rgb_corrupt"),
         (FALLBACK["no-scan"], 400, "rgb_corrupt"),
         (BASE[: len(BASE) // 2], 400, "rgb_corrupt"),
+        (TRUNCATED["cut-scan"], 400, "rgb_corrupt"),
         (FALLBACK["greyscale"], 422, "rgb_wrong_channels"),
     ],
-    ids=["bad-huffman-table", "no-scan", "truncated", "greyscale"],
+    ids=["bad-huffman-table", "no-scan", "truncated", "scan-cut-end-marker-kept", "greyscale"],
 )
 def test_bad_jpeg_upload_is_a_4xx(client, rgb: bytes, status: int, code: str) -> None:
     r = client.post("/v1/segment", files=files_of(rgb=rgb))

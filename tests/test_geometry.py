@@ -162,7 +162,14 @@ def test_intrinsics_formats_and_scaling() -> None:
         ('{"fx": 500, "fy": 500, "cx": 1}', "missing ['cy']"),
         ('{"fx": 500, "fy": 500, "cx": 1, "cy": 1, "k1": 0}', "unknown key(s) ['k1']"),
         ("500, 500, 1", "expected 4 numbers"),
-        ('{"fx": -5, "fy": 500, "cx": 1, "cy": 1}', "must be > 0"),
+        ('{"fx": -5, "fy": 500, "cx": 1, "cy": 1}', "must be in [1, 1e+06] pixels"),
+        # Found by a schemathesis + hand-made attack: each of these was a 500 (float32
+        # overflow in the 3D step, or OverflowError while parsing).
+        ("1e-38, 1e-38, 159.5, 119.5", "must be in [1, 1e+06] pixels"),
+        ('{"fx": ' + "9" * 400 + ', "fy": 1, "cx": 1, "cy": 1}', "integer of 400 digits"),
+        ('{"fx": 500, "fy": 500, "cx": 1, "cy": 1, "width": 1e400, "height": 1}', "finite"),
+        ('{"fx": 500, "fy": 500, "cx": 1, "cy": 1, "width": NaN, "height": 1}', "finite"),
+        ('{"fx": 500, "fy": 500, "cx": 1, "cy": 1, "width": 64.5, "height": 48}', "whole number"),
         ('{"fx": 5', "not valid JSON"),
         ('{"fx": 500, "fy": 500, "cx": 1, "cy": 1, "width": 640}', "both width and height"),
     ],
@@ -181,6 +188,9 @@ def test_bad_intrinsics_name_the_field(raw: str, words: str) -> None:
         ("[[1,0,0,0],[0,1,0,0],[0,0,-1,0],[0,0,0,1]]", "must be a rotation"),  # a mirror
         ("[[1,0,0,0],[0,1,0,0],[0,0,1,0],[0,0,1,1]]", "last row"),
         ("[1, 2, 3]", "4x4"),
+        ("[[1,0,0," + "9" * 400 + "],[0,1,0,0],[0,0,1,0],[0,0,0,1]]", "finite numbers"),
+        ("[[1,0,0,1e303],[0,1,0,0],[0,0,1,0],[0,0,0,1]]", "within 1000 m"),  # null in JSON
+        ("[[1,0,0,1500],[0,1,0,0],[0,0,1,0],[0,0,0,1]]", "metres expected"),
     ],
 )
 def test_bad_camera_to_robot_names_the_field(raw: str, words: str) -> None:

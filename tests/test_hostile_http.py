@@ -292,6 +292,19 @@ def test_protocol_errors_are_json(live: Live) -> None:
     assert error_code(body) == "malformed_http"
 
 
+@pytest.mark.parametrize("size", [17 * 1024, 64 * 1024])
+def test_oversized_headers_are_a_json_400_in_one_read_too(live: Live, size: int) -> None:
+    """An attack found a 64 KiB header sent in one write served 200: h11 bounds only an
+    incomplete head. Both a head h11 sees incomplete and one it gets whole are refused."""
+    head = f"GET /healthz HTTP/1.1\r\nHost: 127.0.0.1\r\nX-Big: {'a' * size}\r\n\r\n"
+    with socket.create_connection(("127.0.0.1", live.port), timeout=5) as sock:
+        sock.sendall(head.encode())
+        status, headers, body = read_response(sock, 3.0)
+    assert status == 400
+    assert headers["content-type"] == "application/json"
+    assert error_code(body) == "malformed_http"
+
+
 def test_connection_limit_answers_json_503(live: Live) -> None:
     """Finding 1: past ``max_connections`` a connection is refused with a JSON 503, and
     served again once connections close."""

@@ -3,9 +3,11 @@
 from __future__ import annotations
 
 import math
+from collections.abc import AsyncIterator
 from contextlib import aclosing
 from dataclasses import dataclass, replace
 
+from python_multipart.multipart import parse_options_header
 from starlette.datastructures import UploadFile
 from starlette.formparsers import MultiPartException, MultiPartParser
 from starlette.requests import Request
@@ -42,6 +44,26 @@ class SegmentForm:
     params: SegmentParams
 
 
+class CloseDelimiter:
+    """Watches a multipart body for its close delimiter (``--boundary--``). python-multipart
+    drops an unfinished last part without a word, so a cut-off upload would otherwise read as
+    a request that sent no file."""
+
+    def __init__(self, content_type: str) -> None:
+        boundary = parse_options_header(content_type)[1].get(b"boundary", b"")
+        self.delimiter = b"--" + boundary + b"--"
+        self.seen = False
+        self._tail = b""  # the previous chunk's last bytes: the delimiter may straddle two
+
+    async def watch(self, chunks: AsyncIterator[bytes]) -> AsyncIterator[bytes]:
+        keep = len(self.delimiter) - 1
+        async for chunk in chunks:
+            if not self.seen:
+                self.seen = self.delimiter in self._tail + chunk[:keep] or self.delimiter in chunk
+                self._tail = (self._tail + chunk)[-keep:]
+            yield chunk
+
+
 def _float(name: str, raw: str, lo: float, hi: float, lo_open: bool = False) -> float:
     try:
         value = float(raw)
@@ -67,8 +89,9 @@ async def parse_segment_form(
             code="expected_multipart",
         )
     body.check_declared()
+    close = CloseDelimiter(ctype)
     try:
-        async with aclosing(body.chunks()) as chunks:
+        async with aclosing(close.watch(body.chunks())) as chunks:
             parser = MultiPartParser(
                 request.headers,
                 chunks,
@@ -81,6 +104,13 @@ async def parse_segment_form(
         raise BadInputError(
             f"malformed multipart body: {exc.message}", code="malformed_multipart"
         ) from None
+    if not close.seen:
+        await form.close()
+        closing = close.delimiter.decode(errors="replace")
+        raise BadInputError(
+            f"malformed multipart body: it ends before the closing {closing!r} (cut off?)",
+            code="malformed_multipart",
+        )
     try:
         items = form.multi_items()
         names = [k for k, _ in items]

@@ -25,7 +25,7 @@ from service.api.errors import install_error_handlers
 from service.api.limiter import Limiter
 from service.api.metrics import CaptureMetrics, Metrics
 from service.api.overlays import OverlayCache
-from service.api.protocol import ConnectionLimitMiddleware
+from service.api.protocol import ConnectionLimitMiddleware, HeadSizeMiddleware
 from service.api.routes import dashboard, docs, health, metrics, model, requests, segment
 from service.api.state import AppState
 from service.api.tracing import TELEMETRY_OFF, TraceIdMiddleware, Tracing
@@ -203,6 +203,7 @@ def create_app(
     protected = [Depends(require_api_key)]
     for r in (segment.router, model.router, requests.router, metrics.router, docs.router):
         app.include_router(r, dependencies=protected)
+    app.add_middleware(HeadSizeMiddleware)
     app.add_middleware(ConnectionLimitMiddleware, retry_after_s=settings.retry_after_s)
     if tracing is not None:  # runs inside ObservabilityMiddleware (added last, runs first)
         app.add_middleware(TraceIdMiddleware)

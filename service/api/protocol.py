@@ -10,6 +10,10 @@
 - **Connection limit.** Past ``max_connections`` open connections, a new connection's request
   is answered 503 ``too_many_connections`` (JSON, ``Connection: close``) by
   ``ConnectionLimitMiddleware``; uvicorn's own ``limit_concurrency`` answers in plain text.
+- **Header size.** A request line + headers past ``MAX_HEAD_BYTES`` get a 400
+  ``malformed_http``: h11's bound (``h11_max_incomplete_event_size``) applies only while a head
+  is incomplete, so a larger head that arrives in one read would pass; ``HeadSizeMiddleware``
+  refuses it whole.
 
 ``mmrnet serve`` passes the class to uvicorn (``http=``); the limits come from the settings.
 """
@@ -28,6 +32,7 @@ from uvicorn.protocols.http.h11_impl import H11Protocol
 from service.settings import Settings, get_settings
 
 OVER_LIMIT = "mmrnet.over_connection_limit"  # key in the ASGI scope's "state"
+MAX_HEAD_BYTES = 16 * 1024  # request line + headers
 
 
 @dataclass(frozen=True)
@@ -155,4 +160,35 @@ class ConnectionLimitMiddleware:
             (b"retry-after", self.retry_after),
         ]
         await send({"type": "http.response.start", "status": 503, "headers": headers})
+        await send({"type": "http.response.body", "body": body})
+
+
+def head_bytes(scope: Scope) -> int:
+    """The size of a request's line and headers as sent (``name: value\r\n`` each)."""
+    line = len(scope["method"]) + len(scope.get("raw_path") or b"") + len(scope["query_string"])
+    return line + sum(len(k) + len(v) + 4 for k, v in scope["headers"])
+
+
+class HeadSizeMiddleware:
+    """Answers a request whose line and headers exceed ``max_bytes`` with a JSON 400, unread."""
+
+    def __init__(self, app: ASGIApp, max_bytes: int = MAX_HEAD_BYTES) -> None:
+        self.app = app
+        self.max_bytes = max_bytes
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        if scope["type"] != "http" or (size := head_bytes(scope)) <= self.max_bytes:
+            await self.app(scope, receive, send)
+            return
+        body = error_json(
+            "malformed_http",
+            f"invalid HTTP request: request line and headers take {size} bytes, more than the "
+            f"limit of {self.max_bytes}",
+        )
+        headers = [
+            (b"content-type", b"application/json"),
+            (b"content-length", str(len(body)).encode()),
+            (b"connection", b"close"),
+        ]
+        await send({"type": "http.response.start", "status": 400, "headers": headers})
         await send({"type": "http.response.body", "body": body})

@@ -94,7 +94,7 @@ def uvicorn_options(settings: Settings) -> dict[str, Any]:
     The protocol class adds the header timeout, JSON protocol errors and the connection
     limit (``service/api/protocol.py``); its limits come from ``get_settings()`` in each
     worker process, or from ``settings`` when they differ from it (in-process servers)."""
-    from service.api.protocol import ConnectionLimits, GuardedH11Protocol
+    from service.api.protocol import MAX_HEAD_BYTES, ConnectionLimits, GuardedH11Protocol
     from service.settings import get_settings
 
     limits = ConnectionLimits.of(settings)
@@ -107,6 +107,7 @@ def uvicorn_options(settings: Settings) -> dict[str, Any]:
         "http": protocol,
         "timeout_keep_alive": settings.keepalive_timeout_s,
         "timeout_graceful_shutdown": int(settings.shutdown_grace_s),
-        # h11's own bound on a request line + headers (16 KiB); larger is a JSON 400.
-        "h11_max_incomplete_event_size": 16 * 1024,
+        # h11's own bound on an incomplete request line + headers; larger is a JSON 400
+        # (HeadSizeMiddleware bounds a complete one).
+        "h11_max_incomplete_event_size": MAX_HEAD_BYTES,
     }

@@ -170,7 +170,13 @@ def _decode_jpeg_rgb(data: bytes, size: tuple[int, int]) -> np.ndarray | None:
         if colorspace != "YCbCr" or (width, height) != size:
             return None
         return simplejpeg.decode_jpeg(data, "RGB")
-    except ValueError:
+    except ValueError as exc:
+        # Scan data that ends early: OpenCV would only warn and fill the rest of the frame
+        # with grey, which the model would then segment as if it were the scene.
+        if "premature end" in str(exc).lower():
+            raise CorruptInputError(
+                f"rgb: JPEG is truncated ({exc})", code=f"{Modality.RGB}_corrupt"
+            ) from None
         return None
 
 

@@ -18,7 +18,6 @@ import cv2
 import numpy as np
 
 from service.dataplane.errors import CalibrationError
-from service.dataplane.postprocess import kept
 from service.dataplane.result import Calibration, ObjectResult, SegmentParams
 from service.inference.session import PassOutput
 from service.perception.calibration import (
@@ -148,15 +147,16 @@ def _paste_sampled(
 
 
 def mask_crops(
-    pass_output: PassOutput, threshold: float, letterbox: Letterbox, params: GeometryParams
+    pass_output: PassOutput, index: np.ndarray, letterbox: Letterbox, params: GeometryParams
 ) -> list[Crop]:
-    """The masks of the detections ``detections_at`` keeps, over their paste windows, sampled
-    at each object's grid step: the same pasting as their RLEs (``rle.masks_to_rles``, boxes
-    out of ``letterbox`` alike), so the 3D uses the served masks, at the pixels it measures."""
-    keep, boxes, _ = kept(pass_output, threshold, letterbox)
+    """The masks of the detections ``detections_at`` kept (``Detections.index``: their rows in
+    ``pass_output``), over their paste windows, sampled at each object's grid step: the same
+    pasting as their RLEs (``rle.masks_to_rles``, boxes out of ``letterbox`` alike), so the 3D
+    uses the served masks, at the pixels it measures."""
+    boxes = letterbox.to_content(pass_output.boxes[index])
     scale, width, height = letterbox.scale, letterbox.width, letterbox.height
     crops: list[Crop] = []
-    for box, prob in zip(boxes, pass_output.masks[keep], strict=True):
+    for box, prob in zip(boxes, pass_output.masks[index], strict=True):
         window = paste_window(box, height, width, scale)
         ix0, iy0, ix1, iy1 = window
         step = grid_step(iy1 - iy0, ix1 - ix0, params)

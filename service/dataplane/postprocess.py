@@ -33,6 +33,7 @@ class Detections:
     # mask head is) and the share of its support that is neither clearly in nor out.
     mask_confidence: np.ndarray  # float32 [N]
     mask_uncertainty: np.ndarray  # float32 [N]
+    index: np.ndarray  # int [N]: each detection's row in the pass (for ``mask_crops``)
 
     def __len__(self) -> int:
         return len(self.scores)
@@ -53,10 +54,19 @@ def detections_at(pass_output: PassOutput, threshold: float, letterbox: Letterbo
     probs = pass_output.masks[keep]
     height, width = letterbox.height, letterbox.width
     rles, areas = masks_to_rles(raw_boxes, probs, height, width, letterbox.scale)
+    # A mask that covers no pixel of the image is no object: a sliver of a box at an extreme
+    # aspect ratio (an attack's 4096x1 upload returned one with area 0).
+    if not (nonempty := areas > 0).all():
+        keep, boxes, probs, areas = (
+            keep[nonempty],
+            boxes[nonempty],
+            probs[nonempty],
+            areas[nonempty],
+        )
+        rles = [r for r, ok in zip(rles, nonempty, strict=True) if ok]
     confidence, uncertainty = mask_quality(probs)
-    return Detections(
-        boxes, pass_output.scores[keep].astype(np.float32), rles, areas, confidence, uncertainty
-    )
+    scores = pass_output.scores[keep].astype(np.float32)
+    return Detections(boxes, scores, rles, areas, confidence, uncertainty, keep)
 
 
 def kept(

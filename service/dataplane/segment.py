@@ -120,7 +120,7 @@ def run_segment(
         features = None
         if mc is not None:
             assert depth.registered is not None  # fused mode: depth passed its checks
-            crops = mask_crops(out.passes[Condition.FUSED], thr, letterbox, gp)
+            crops = mask_crops(out.passes[Condition.FUSED], fused.index, letterbox, gp)
             features = risk_features(
                 scores=fused.scores,
                 boxes=fused.boxes,
@@ -166,7 +166,7 @@ def run_segment(
             unavailable = NO_INTRINSICS
         else:
             if crops is None:
-                crops = mask_crops(out.passes[Condition.FUSED], thr, letterbox, gp)
+                crops = mask_crops(out.passes[Condition.FUSED], fused.index, letterbox, gp)
             for o, g in zip(
                 objects,
                 object_geometries(crops, depth.registered, calibration, gp),

@@ -17,6 +17,12 @@ from typing import Any
 import numpy as np
 
 INTRINSICS_KEYS = ("fx", "fy", "cx", "cy")
+# Bounds that keep every 3D figure finite in float32. A focal length under a pixel is a field
+# of view past 179 degrees at 640 px; above these no camera is calibrated, and a translation
+# past a kilometre is a unit mistake (millimetres for metres), not a robot cell.
+FOCAL_PX = (1.0, 1e6)
+MAX_SIDE_PX = 1 << 20
+MAX_TRANSLATION_M = 1e3
 
 
 @dataclass(frozen=True)
@@ -69,9 +75,26 @@ def _json_or_numbers(raw: str | Any) -> Any:
 def _finite(name: str, value: Any) -> float:
     if isinstance(value, bool) or not isinstance(value, int | float):
         raise ValueError(f"{name} must be a number, got {value!r}")
-    if not math.isfinite(value):
+    try:
+        number = float(value)  # an int of hundreds of digits overflows
+    except OverflowError:
+        raise ValueError(
+            f"{name} must be finite, got an integer of {len(str(value))} digits"
+        ) from None
+    if not math.isfinite(number):
         raise ValueError(f"{name} must be finite, got {value}")
-    return float(value)
+    return number
+
+
+def _whole_pixels(name: str, value: Any) -> int:
+    if isinstance(value, bool) or not isinstance(value, int | float):
+        raise ValueError(f"{name} must be a positive whole number of pixels, got {value!r}")
+    number = _finite(name, value)
+    if not 1 <= number <= MAX_SIDE_PX or number != int(number):
+        raise ValueError(
+            f"{name} must be a whole number of pixels in [1, {MAX_SIDE_PX}], got {value!r}"
+        )
+    return int(number)
 
 
 def parse_intrinsics(raw: str | Mapping[str, Any] | Sequence[float]) -> Intrinsics:
@@ -95,16 +118,17 @@ def parse_intrinsics(raw: str | Mapping[str, Any] | Sequence[float]) -> Intrinsi
             + f"allowed: {list(allowed)}"
         )
     fx, fy, cx, cy = (_finite(k, value[k]) for k in INTRINSICS_KEYS)
-    if fx <= 0 or fy <= 0:
-        raise ValueError(f"focal lengths must be > 0 pixels, got fx={fx}, fy={fy}")
+    lo, hi = FOCAL_PX
+    if not (lo <= fx <= hi and lo <= fy <= hi):
+        raise ValueError(f"focal lengths must be in [{lo:g}, {hi:g}] pixels, got fx={fx}, fy={fy}")
     size = [value.get("width"), value.get("height")]
     if (size[0] is None) != (size[1] is None):
         raise ValueError("give both width and height (the calibrated image size) or neither")
     if size[0] is not None:
-        for k, v in zip(("width", "height"), size, strict=True):
-            if isinstance(v, bool) or not isinstance(v, int | float) or v < 1 or v != int(v):
-                raise ValueError(f"{k} must be a positive whole number of pixels, got {v!r}")
-        return Intrinsics(fx, fy, cx, cy, int(size[0]), int(size[1]))
+        width, height = (
+            _whole_pixels(k, v) for k, v in zip(("width", "height"), size, strict=True)
+        )
+        return Intrinsics(fx, fy, cx, cy, width, height)
     return Intrinsics(fx, fy, cx, cy)
 
 
@@ -129,13 +153,14 @@ def check_intrinsics_for(intr: Intrinsics, width: int, height: int, tolerance: f
 
 def parse_rigid_transform(raw: str | Sequence[Any], tol: float = 1e-3) -> np.ndarray:
     """A 4x4 rigid transform (rotation + translation in metres): JSON ``[[...] x4]`` rows, or
-    16 numbers row-major. Raises ``ValueError`` unless the last row is ``0 0 0 1`` and the
-    rotation is orthonormal with determinant +1 (within ``tol``)."""
+    16 numbers row-major. Raises ``ValueError`` unless the last row is ``0 0 0 1``, the
+    rotation is orthonormal with determinant +1 (within ``tol``) and the translation is within
+    ``MAX_TRANSLATION_M``."""
     value = _json_or_numbers(raw)
     try:
         m = np.asarray(value, dtype=np.float64)
-    except (TypeError, ValueError):
-        raise ValueError("expected a 4x4 matrix of numbers") from None
+    except (TypeError, ValueError, OverflowError):  # OverflowError: an int of hundreds of digits
+        raise ValueError("expected a 4x4 matrix of finite numbers") from None
     if m.shape == (16,):
         m = m.reshape(4, 4)
     if m.shape != (4, 4):
@@ -151,6 +176,12 @@ def parse_rigid_transform(raw: str | Sequence[Any], tol: float = 1e-3) -> np.nda
             "the upper-left 3x3 must be a rotation (orthonormal, determinant +1): "
             f"max |R R^T - I| = {err:.2g}, det = {np.linalg.det(r):.3g}; scale and mirroring "
             "are not rigid"
+        )
+    reach = float(np.abs(m[:3, 3]).max())
+    if reach > MAX_TRANSLATION_M:
+        raise ValueError(
+            f"the translation must be within {MAX_TRANSLATION_M:g} m on each axis (metres "
+            f"expected), got {reach:g}"
         )
     return m
 

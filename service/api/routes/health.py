@@ -5,6 +5,7 @@ from __future__ import annotations
 from fastapi import APIRouter
 
 from service.api.deps import StateDep, require_model
+from service.api.schemas import ErrorResponse
 
 router = APIRouter(tags=["health"])
 
@@ -15,7 +16,12 @@ async def healthz() -> dict[str, str]:
     return {"status": "ok"}
 
 
-@router.get("/readyz")
+@router.get(
+    "/readyz",
+    responses={
+        503: {"model": ErrorResponse, "description": "`model_not_ready`: loading or warming"}
+    },
+)
 async def readyz(state: StateDep) -> dict[str, str]:
     """Ready when the model is loaded and warmed; 503 ``model_not_ready`` otherwise."""
     model = require_model(state)
