@@ -13,8 +13,6 @@ from __future__ import annotations
 import http.client
 import os
 import resource
-import subprocess
-import sys
 import threading
 import time
 from collections.abc import Iterator
@@ -24,11 +22,9 @@ from pathlib import Path
 from urllib.parse import urlsplit
 
 import numpy as np
+from _serving import free_port, service
 
 from service.inference.session import OnnxModel
-
-REPO = Path(__file__).resolve().parent.parent
-PORT = 18765
 
 
 @dataclass(frozen=True)
@@ -79,39 +75,18 @@ def raw_model_rate(
 
 @contextmanager
 def serving(
-    model_path: Path, threads: int, concurrency: int, queue: int
+    model_path: Path, threads: int, concurrency: int, queue: int, safety_policy: str
 ) -> Iterator[tuple[str, int]]:
-    """A real service (``mmrnet serve``, uvicorn, one worker, in the process it starts) on
-    localhost; yields its URL and PID."""
-    import httpx
-
-    env = {
-        **os.environ,
-        "MMRNET_MODEL_PATH": str(model_path),
-        "MMRNET_PORT": str(PORT),
-        "MMRNET_HOST": "127.0.0.1",
+    """A real service in this configuration on localhost; yields its URL and PID."""
+    port = free_port()
+    settings = {
         "MMRNET_INTRA_OP_THREADS": str(threads),
         "MMRNET_MAX_CONCURRENCY": str(concurrency),
         "MMRNET_MAX_QUEUE": str(queue),
-        "MMRNET_LOG_LEVEL": "warning",
+        "MMRNET_SAFETY_POLICY": safety_policy,  # "mc" where the model has no risk file
     }
-    proc = subprocess.Popen([sys.executable, "-m", "service.cli", "serve"], cwd=REPO, env=env)
-    base = f"http://127.0.0.1:{PORT}"
-    try:
-        deadline = time.time() + 120
-        while time.time() < deadline:
-            try:
-                if httpx.get(base + "/readyz", timeout=1).status_code == 200:
-                    break
-            except httpx.HTTPError:
-                pass
-            time.sleep(0.5)
-        else:
-            raise RuntimeError("service did not become ready")
-        yield base, proc.pid
-    finally:
-        proc.terminate()
-        proc.wait(timeout=30)
+    with service(model_path, port, settings) as (proc, _):
+        yield f"http://127.0.0.1:{port}", proc.pid
 
 
 def http_round_trip(base: str, files: dict, reps: int) -> tuple[float, float]:

@@ -25,20 +25,18 @@ import collections
 import os
 import socket
 import struct
-import subprocess
 import sys
-import tempfile
 import threading
 import time
 import zlib
-from collections.abc import Callable, Iterator
+from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
-from contextlib import contextmanager
 from pathlib import Path
 
 import cv2
 import httpx
 import numpy as np
+from _serving import free_port, service
 from _timing import load_average, machine
 
 REPO = Path(__file__).resolve().parent.parent
@@ -71,46 +69,6 @@ class RssSampler:
     def stop(self) -> None:
         self._stop.set()
         self._thread.join(timeout=2)
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
-
-
-@contextmanager
-def service(model: Path, port: int) -> Iterator[tuple[subprocess.Popen, Path]]:
-    """``mmrnet serve`` on 127.0.0.1:``port`` with default settings, until ready; its output
-    goes to a log file."""
-    env = {k: v for k, v in os.environ.items() if not k.startswith("MMRNET_")}
-    env.update({"MMRNET_LOG_LEVEL": "warning", "MMRNET_WARMUP_RUNS": "2"})
-    cmd = [sys.executable, "-m", "service.cli", "serve", "--model", str(model)]
-    cmd += ["--host", "127.0.0.1", "--port", str(port)]
-    log = Path(tempfile.mkdtemp(prefix="bench-reliability-")) / "service.log"
-    with log.open("wb") as out:  # a file, not a pipe: a full pipe would stall the service
-        proc = subprocess.Popen(cmd, cwd=REPO, env=env, stdout=out, stderr=subprocess.STDOUT)
-    try:
-        deadline = time.monotonic() + 180
-        while time.monotonic() < deadline:
-            if proc.poll() is not None:
-                raise RuntimeError(f"service exited: {log.read_text()[-2000:]}")
-            try:
-                if httpx.get(f"http://127.0.0.1:{port}/readyz", timeout=2).status_code == 200:
-                    break
-            except httpx.HTTPError:
-                pass
-            time.sleep(0.5)
-        else:
-            raise RuntimeError("service not ready after 180 s")
-        yield proc, log
-    finally:
-        proc.terminate()
-        try:
-            proc.wait(timeout=30)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait(timeout=10)
 
 
 def multipart(files: dict[str, bytes]) -> bytes:

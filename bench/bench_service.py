@@ -5,10 +5,10 @@
    modality's input chain (decode, health, preprocess) timed alone.
 2. MC computation (box + mask, two modalities) at 50 fused objects.
 3. Requests/s at saturation through real HTTP (uvicorn, one worker) vs the raw model's rate
-   in the same configuration (goal >= 0.9), with one 2-thread pipeline and with two 1-thread
-   pipelines, in alternating rounds (bench/_saturation.py); the CPU a served request and a raw
-   run each cost, and the ceiling their ratio sets; and what one HTTP round trip adds to the
-   pipeline's own time.
+   in the same configuration (goal >= 0.9), with one pipeline of --threads threads and with
+   --threads one-thread pipelines, in alternating rounds (bench/_saturation.py); the CPU a
+   served request and a raw run each cost, and the ceiling their ratio sets; and what one HTTP
+   round trip adds to the pipeline's own time.
 4. The 3D step (centroid, extent, pick point per object, pick order) as a share of a fused
    request's server time at 480x640 with 20 objects (goal <= 5%): its own stage time, and the
    request with intrinsics against the same request without (3D off), interleaved.
@@ -21,6 +21,7 @@
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import functools
 import os
 import statistics
@@ -75,8 +76,9 @@ def load_scene(height: int, width: int, rgb_format: str = ".png") -> tuple[bytes
     return rgb_bytes, cv2.imencode(".png", depth)[1].tobytes()
 
 
-def request_params(model: OnnxModel) -> SegmentParams:
-    return SegmentParams(model.info.score_threshold, 0.5, 0.5, None, False)
+def request_params(settings: Settings, model: OnnxModel) -> SegmentParams:
+    """What a request that sets no parameters gets: the service's defaults, as section 3's."""
+    return SegmentParams.defaults(settings, model.info.score_threshold)
 
 
 def interleaved(
@@ -101,7 +103,7 @@ def bench_overhead(
     model: OnnxModel, settings: Settings, risk: RiskModel | None, reps: int
 ) -> dict[str, dict]:
     """Stage medians of a 480x640 request, per RGB upload format."""
-    params = request_params(model)
+    params = request_params(settings, model)
     runs = {
         fmt: functools.partial(
             _timed_request, model, settings, params, *load_scene(480, 640, fmt), risk
@@ -122,7 +124,7 @@ def bench_input_chains(settings: Settings, model: OnnxModel, reps: int) -> dict[
     """Stage medians (s) of each modality's input chain alone, one after the other: what the
     side-by-side input stage of a 480x640 request is made of."""
     info = model.info
-    params = request_params(model)
+    params = request_params(settings, model)
     png_rgb, depth = load_scene(480, 640, ".png")
     jpeg_rgb, _ = load_scene(480, 640, ".jpg")
     frame = rgb_size(png_rgb, settings.max_pixels)
@@ -172,15 +174,15 @@ class PaddedModel:
     fused score). The bundled model finds at most ~19 objects in any simulated scene (17 in
     the sample); the 3D goal is stated at 20. Everything after the model runs on them."""
 
-    def __init__(self, model: OnnxModel, n: int) -> None:
-        self.model, self.n, self.info = model, n, model.info
+    def __init__(self, model: OnnxModel, n: int, threshold: float) -> None:
+        self.model, self.n, self.info, self.threshold = model, n, model.info, threshold
 
     def run(
         self, rgb: np.ndarray | None, depth: np.ndarray | None, presence: tuple[float, float]
     ) -> ModelOutput:  # the SegmentationModel protocol
         out = self.model.run(rgb, depth, presence)
         fused = out.passes[Condition.FUSED]
-        keep = fused.scores >= self.info.score_threshold
+        keep = fused.scores >= self.threshold  # the request's: these are its objects
         extra = [out.passes[c] for c in (Condition.RGB_ONLY, Condition.DEPTH_ONLY)]
         boxes = np.concatenate([fused.boxes[keep], *(p.boxes for p in extra)])[: self.n]
         masks = np.concatenate([fused.masks[keep], *(p.masks for p in extra)])[: self.n]
@@ -198,12 +200,9 @@ def bench_geometry(
     server time (the pipeline, the response model and its JSON), and the request with
     intrinsics against the same request without them (3D off), interleaved."""
     rgb, depth = load_scene(480, 640, ".png")
-    padded = PaddedModel(model, n)
-    base = request_params(model)
-    on = SegmentParams(
-        base.score_threshold, base.mc_mask_threshold, base.mc_box_threshold, None, False,
-        SAMPLE_INTRINSICS,
-    )  # fmt: skip
+    base = request_params(settings, model)
+    padded = PaddedModel(model, n, base.score_threshold)
+    on = dataclasses.replace(base, intrinsics=SAMPLE_INTRINSICS)
     run_on = functools.partial(_timed_request, padded, settings, on, rgb, depth, risk)
     run_off = functools.partial(_timed_request, padded, settings, base, rgb, depth, risk)
     run_on(), run_off()  # warm
@@ -359,7 +358,7 @@ def main() -> int:
         depth_input(depth_bytes, frame, settings, None, info).model_input,
     )
     files = {"rgb": ("rgb.png", rgb_bytes), "depth": ("depth.png", depth_bytes)}
-    del model  # free the cores for the server
+    del model  # its memory: the server and the raw model load their own sessions
     print(f"\n[3] saturation, {args.clients} clients, one uvicorn worker (goal: >= 0.9 of raw)")
     # Latency-first (one pipeline using every thread) vs throughput-first (one pipeline per
     # core, single-threaded): MMRNET_MAX_CONCURRENCY x MMRNET_INTRA_OP_THREADS, each against
@@ -369,7 +368,8 @@ def main() -> int:
         name = f"max_concurrency {concurrency} x {threads} intra-op threads"
         raw_model = OnnxModel(args.model, intra_op_threads=threads)
         raw_model.warmup(1)
-        with serving(args.model, threads, concurrency, args.clients * 2) as (base, pid):
+        policy = settings.safety_policy
+        with serving(args.model, threads, concurrency, args.clients * 2, policy) as (base, pid):
             if concurrency == 1:
                 wall, added = http_round_trip(base, files, args.reps)
                 print(

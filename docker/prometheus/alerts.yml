@@ -129,10 +129,13 @@ groups:
             Right after a model change the daily baseline still holds the old model's values.
 
       - alert: MMRNetUnsafeObjectRateHigh
+        # A healthy cell is not at zero: at the bundled model's operating point (risk >= 0.126)
+        # 37% of objects are unsafe on 60 scenes each of test and test-novel (the card: 88% of
+        # bad and 30-31% of good detections flagged), so the bound sits well above that.
         expr: >
           sum by (job) (rate(mmrnet_unsafe_objects_total{job="mmrnet"}[10m]))
           / sum by (job) (rate(mmrnet_objects_total{job="mmrnet"}[10m]))
-          > 0.3
+          > 0.5
           and on (job)
           sum by (job) (increase(mmrnet_objects_total{job="mmrnet"}[10m])) >= 20
         for: 10m
@@ -142,11 +145,13 @@ groups:
           summary: "{{ $value | humanizePercentage }} of detected objects are not safe to pick"
           description: >-
             Over the last 10 minutes {{ $value | humanizePercentage }} of detected objects were
-            flagged pick_safe=false (threshold 30%, at least 20 objects). Picks are being
-            skipped, so throughput drops. See which reasons dominate in Grafana ("Unsafe objects
-            by reason", metric mmrnet_unsafe_objects_total by reason) or on the reliability
-            dashboard: low MC points to a sensor or unfamiliar items, degraded mode points to a
-            missing camera (see MMRNetModalityUnavailable).
+            flagged pick_safe=false (threshold 50%, at least 20 objects; about 37% is normal at
+            the bundled model's operating point). Picks are being skipped, so throughput drops.
+            See which reasons dominate in Grafana ("Unsafe objects by reason", metric
+            mmrnet_unsafe_objects_total by reason) or on the reliability dashboard:
+            risk_above_threshold or mc_*_below_threshold points to unfamiliar items or a sensor,
+            image_mc_below_threshold to a whole frame gone wrong (see MMRNetCameraSilentFault),
+            degraded_mode to a missing camera (see MMRNetModalityUnavailable).
 
       - alert: MMRNetModalityUnavailable
         expr: >

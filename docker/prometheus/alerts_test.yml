@@ -130,13 +130,13 @@ tests:
         exp_alerts: []
 
   # ---------------------------------------------------------------- MMRNetUnsafeObjectRateHigh
-  - name: 40% unsafe objects fires
+  - name: 60% unsafe objects fires
     interval: 1m
     input_series:
       - series: 'mmrnet_objects_total{job="mmrnet", instance="mmrnet:8000", mode="fused"}'
         values: '0+10x30'
-      - series: 'mmrnet_unsafe_objects_total{job="mmrnet", instance="mmrnet:8000", reason="low_mc"}'
-        values: '0+3x30'
+      - series: 'mmrnet_unsafe_objects_total{job="mmrnet", instance="mmrnet:8000", reason="risk_above_threshold"}'
+        values: '0+5x30'
       - series: 'mmrnet_unsafe_objects_total{job="mmrnet", instance="mmrnet:8000", reason="degraded_mode"}'
         values: '0+1x30'
     alert_rule_test:
@@ -150,16 +150,16 @@ tests:
               severity: warning
               job: mmrnet
             exp_annotations:
-              summary: "40% of detected objects are not safe to pick"
-              description: "Over the last 10 minutes 40% of detected objects were flagged pick_safe=false (threshold 30%, at least 20 objects). Picks are being skipped, so throughput drops. See which reasons dominate in Grafana (\"Unsafe objects by reason\", metric mmrnet_unsafe_objects_total by reason) or on the reliability dashboard: low MC points to a sensor or unfamiliar items, degraded mode points to a missing camera (see MMRNetModalityUnavailable)."
+              summary: "60% of detected objects are not safe to pick"
+              description: "Over the last 10 minutes 60% of detected objects were flagged pick_safe=false (threshold 50%, at least 20 objects; about 37% is normal at the bundled model's operating point). Picks are being skipped, so throughput drops. See which reasons dominate in Grafana (\"Unsafe objects by reason\", metric mmrnet_unsafe_objects_total by reason) or on the reliability dashboard: risk_above_threshold or mc_*_below_threshold points to unfamiliar items or a sensor, image_mc_below_threshold to a whole frame gone wrong (see MMRNetCameraSilentFault), degraded_mode to a missing camera (see MMRNetModalityUnavailable)."
 
-  - name: 20% unsafe objects, or high rate on few objects, does not fire
+  - name: a healthy cell's 40% unsafe objects, or a high rate on few objects, does not fire
     interval: 1m
     input_series:
       - series: 'mmrnet_objects_total{job="mmrnet", instance="mmrnet:8000", mode="fused"}'
         values: '0+10x30'
-      - series: 'mmrnet_unsafe_objects_total{job="mmrnet", instance="mmrnet:8000", reason="low_mc"}'
-        values: '0+2x30'
+      - series: 'mmrnet_unsafe_objects_total{job="mmrnet", instance="mmrnet:8000", reason="risk_above_threshold"}'
+        values: '0+4x30'
       - series: 'mmrnet_objects_total{job="mmrnet", instance="mmrnet:8001", mode="fused"}'
         values: '0+1x30'
     alert_rule_test:
@@ -167,11 +167,11 @@ tests:
         alertname: MMRNetUnsafeObjectRateHigh
         exp_alerts: []
     promql_expr_test:
-      - expr: round(mmrnet:unsafe_object_ratio:rate10m, 0.001)   # 2 / (10 + 1)
+      - expr: round(mmrnet:unsafe_object_ratio:rate10m, 0.001)   # 4 / (10 + 1)
         eval_time: 25m
         exp_samples:
           - labels: '{job="mmrnet"}'
-            value: 0.182
+            value: 0.364
 
   - name: all-unsafe objects on low volume does not fire
     interval: 1m

@@ -2,8 +2,15 @@
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
+
+
+def auroc_or_chance(row: Mapping[str, Any], key: str) -> float:
+    """A sweep row's AUROC ``key``; None (one class of frames only, as for the clean row) reads
+    as chance."""
+    return 0.5 if row[key] is None else float(row[key])
 
 
 def _f(v: float | None, fmt: str = ".2f") -> str:
@@ -104,9 +111,9 @@ def render_sweep(result: dict[str, Any], out: Path) -> None:
                 f"{_f(r['auroc_confidence'])} |\n"
             )
             labels.append(f"{name}\n{severity}")
-            mc_auc.append(r["auroc_image_mc"] or 0.5)
-            sm_auc.append(r["auroc_modality_mc"] or 0.5)
-            conf_auc.append(r["auroc_confidence"] or 0.5)
+            mc_auc.append(auroc_or_chance(r, "auroc_image_mc"))
+            sm_auc.append(auroc_or_chance(r, "auroc_modality_mc"))
+            conf_auc.append(auroc_or_chance(r, "auroc_confidence"))
     rule = result["verdict_rule"]
     lines.append(VERDICT_HEAD.format(separates=rule["separates"], harmless=rule["harmless_ap"]))
     lines += [verdict_line(name, fault) for name, fault in result["faults"].items()]

@@ -29,6 +29,7 @@ import numpy as np
 
 from model_export.evaluation import GOOD_IOU
 from model_export.risk.collect import best_ious
+from model_export.risk.report import auroc_or_chance, render_sweep
 from model_export.risk.silent_faults import HELD_OUT_OF_RISK_FIT, SILENT_FAULTS, scene_bytes
 from service.contract import Condition, Modality
 from service.dataplane.model import SegmentationModel
@@ -155,8 +156,8 @@ def verdict(family: Mapping[str, Any], clean_ap: float) -> dict[str, Any]:
     ``missed`` (it costs the masks and MC does not see it)."""
     severity, r = list(family["severities"].items())[-1]
 
-    def auroc(key: str) -> float:  # no AUROC (one class of frames only): chance
-        return 0.5 if r[key] is None else r[key]
+    def auroc(key: str) -> float:
+        return auroc_or_chance(r, key)
 
     signals = {"image MC": auroc("auroc_image_mc"), "S_m": auroc("auroc_modality_mc")}
     signal = max(signals, key=signals.__getitem__)
@@ -209,8 +210,9 @@ def sweep(
     out: dict[str, Any] = {
         "data": str(root),
         "scenes": len(dataset),
+        # Clean against clean: no AUROC to speak of.
         "clean": summarise(root, ids, clean, clean, Modality.RGB, policies)
-        | {"auroc_image_mc": None},
+        | dict.fromkeys(("auroc_image_mc", "auroc_modality_mc", "auroc_confidence")),
         "verdict_rule": {"separates": SEPARATES, "harmless_ap": HARMLESS_AP},
         "faults": {},
     }
@@ -240,7 +242,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from model_export.risk.report import render_sweep
     from service.inference.provenance import file_sha256, load_risk_model
     from service.inference.session import OnnxModel
 

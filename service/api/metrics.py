@@ -27,11 +27,11 @@ from service.perception.sensor_health import Health
 
 LATENCY_BUCKETS = (0.005, 0.01, 0.025, 0.05, 0.1, 0.15, 0.2, 0.3, 0.5, 0.75, 1.0, 2.0, 5.0, 10.0)
 MC_BUCKETS = (0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9, 0.95, 1.0)
-# S_m per camera: clean levels differ by camera (bundled model, test split: RGB ~0.44, depth
-# ~0.60 mask) and the silent-fault alert compares a camera with its own baseline, so the
-# median must resolve a 20 % drop: 0.05 steps.
+# S_m per camera: clean levels differ by camera and scene (bundled model 0.4.2, mask S_m
+# medians: RGB 0.77 / depth 0.74 on test, 0.67 / 0.69 on test-novel) and the silent-fault alert
+# compares a camera with its own baseline, so the median must resolve a 20 % drop: 0.05 steps.
 MODALITY_MC_BUCKETS = tuple(round(0.05 * k, 2) for k in range(1, 21))
-# Pick risk is a probability whose operating point sits low (bundled model: 0.127): finer there.
+# Pick risk is a probability whose operating point sits low (bundled model: 0.126): finer there.
 RISK_BUCKETS = (0.01, 0.025, 0.05, 0.075, 0.1, 0.125, 0.15, 0.2, 0.25, 0.3, 0.4, 0.5, 0.6)
 RISK_BUCKETS += (0.7, 0.8, 0.9, 1.0)
 

@@ -18,7 +18,6 @@ A client that goes away mid-upload raises ``ClientGoneError`` (499 in the metric
 from __future__ import annotations
 
 import asyncio
-import math
 from collections.abc import AsyncIterator
 
 from starlette.requests import Request
@@ -137,8 +136,3 @@ class BodyReader:
         """Give the received bytes back to the budget (the request is over)."""
         self.budget.give_back(self.received)
         self.received = 0
-
-
-def retry_after(seconds: float, floor: int) -> str:
-    """A ``Retry-After`` value: whole seconds, at least ``floor``."""
-    return str(max(floor, math.ceil(seconds)))

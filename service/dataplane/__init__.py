@@ -17,5 +17,7 @@ response from the :class:`~service.dataplane.result.SegmentResult`.
 - ``result``: the request's params and result
 - ``overlay``: the PNG overlay (``overlay_verdict``: its operator view); ``window``: the last N
   results, for the dashboard
+- ``capture``: the optional capture of flagged and sampled requests (``capture_store``: its
+  bounded folder in the dataset layout)
 - ``timing``: wall time per stage; ``errors``: the dataplane's errors
 """

@@ -41,9 +41,6 @@ from service.settings import Settings
 
 log = logging.getLogger("mmrnet.capture")
 
-REASONS: tuple[str, ...] = ("low_mc", "high_risk", "sampled")
-"""Why a request was captured; the first that applies labels ``mmrnet_captured_total``."""
-DROP_REASONS: tuple[str, ...] = ("queue_full", "incomplete", "too_large", "write_error")
 STORED_DEPTH_UNIT_M = 0.001  # non-PNG depth is stored as 16-bit millimetres, like the sim's
 
 
@@ -58,7 +55,8 @@ class CaptureCounters(Protocol):
 
 
 class CaptureSkipped(Exception):
-    """An item that cannot be stored; ``reason`` is one of ``DROP_REASONS``."""
+    """An item that cannot be stored; ``reason`` (``incomplete``, ``too_large``,
+    ``write_error``; a full queue is ``queue_full``) labels ``mmrnet_capture_dropped_total``."""
 
     def __init__(self, reason: str, message: str) -> None:
         super().__init__(message)
@@ -115,7 +113,8 @@ class CaptureItem:
 
 
 def flagged_reasons(result: SegmentResult, mc_threshold: float, risk_threshold: float) -> list[str]:
-    """``low_mc`` and/or ``high_risk`` for ``result`` (the rule, without the sampling)."""
+    """``low_mc`` and/or ``high_risk`` for ``result`` (the rule, without the sampling, whose
+    reason is ``sampled``); the first labels ``mmrnet_captured_total``."""
     reasons = []
     mc = result.mc
     if mc is not None and mc.mask.image_mc is not None and mc.mask.image_mc < mc_threshold:

@@ -28,10 +28,6 @@ from service.perception.preprocess import METADATA_KEY, PreprocessParams
 log = logging.getLogger("mmrnet.inference")
 RGB_INPUT, DEPTH_INPUT, PRESENCE_INPUT = INPUT_NAMES
 
-# TODO(vocabulary): model_export moves to service.contract (Condition.presence, CONDITIONS).
-PASS_PRESENCE = {c.onnx_prefix: c.presence for c in CONDITIONS}
-PASSES = tuple(PASS_PRESENCE)
-
 
 class ModelLoadError(RuntimeError):
     """The model file is missing, unreadable, or does not follow the contract."""

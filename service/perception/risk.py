@@ -150,8 +150,9 @@ class Tree:
 @dataclass(frozen=True)
 class Forest:
     """Every tree of an ensemble side by side ([trees, nodes], padded with leaves), walked
-    together: one numpy step per tree level rather than per tree and level: 0.2 ms instead of
-    4.3 ms for 18 objects and the 150 trees of the bundled risk model (one tree at a time)."""
+    together: one numpy step per tree level rather than per tree and level: 0.5 ms instead of
+    4.3 ms for 17 objects and the 150 trees of the bundled risk model (one tree at a time;
+    README, Intel; 0.4 ms on the AMD)."""
 
     feature: np.ndarray
     threshold: np.ndarray
@@ -229,13 +230,7 @@ class RiskModel:
             "features": list(self.features),
             "init": self.init,
             "learning_rate": self.learning_rate,
-            "trees": [
-                {
-                    k: getattr(t, k).tolist()
-                    for k in ("feature", "threshold", "left", "right", "value")
-                }
-                for t in self.trees
-            ],
+            "trees": [{k: getattr(t, k).tolist() for k in TREE_ARRAYS} for t in self.trees],
             "calibration": {"x": self.calibration_x.tolist(), "y": self.calibration_y.tolist()},
             "threshold": self.threshold,
             "image_mc_threshold": self.image_mc_threshold,

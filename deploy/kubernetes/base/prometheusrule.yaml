@@ -106,18 +106,19 @@ spec:
               holds the old model''s values.'
         - alert: MMRNetUnsafeObjectRateHigh
           expr: |
-            sum by (job) (rate(mmrnet_unsafe_objects_total{job="mmrnet"}[10m])) / sum by (job) (rate(mmrnet_objects_total{job="mmrnet"}[10m])) > 0.3 and on (job) sum by (job) (increase(mmrnet_objects_total{job="mmrnet"}[10m])) >= 20
+            sum by (job) (rate(mmrnet_unsafe_objects_total{job="mmrnet"}[10m])) / sum by (job) (rate(mmrnet_objects_total{job="mmrnet"}[10m])) > 0.5 and on (job) sum by (job) (increase(mmrnet_objects_total{job="mmrnet"}[10m])) >= 20
           for: 10m
           labels:
             severity: warning
           annotations:
             summary: '{{ $value | humanizePercentage }} of detected objects are not safe to pick'
             description: 'Over the last 10 minutes {{ $value | humanizePercentage }} of detected objects
-              were flagged pick_safe=false (threshold 30%, at least 20 objects). Picks are being skipped,
-              so throughput drops. See which reasons dominate in Grafana ("Unsafe objects by reason",
-              metric mmrnet_unsafe_objects_total by reason) or on the reliability dashboard: low MC
-              points to a sensor or unfamiliar items, degraded mode points to a missing camera (see
-              MMRNetModalityUnavailable).'
+              were flagged pick_safe=false (threshold 50%, at least 20 objects; about 37% is normal
+              at the bundled model''s operating point). Picks are being skipped, so throughput drops.
+              See which reasons dominate in Grafana ("Unsafe objects by reason", metric mmrnet_unsafe_objects_total
+              by reason) or on the reliability dashboard: risk_above_threshold or mc_*_below_threshold
+              points to unfamiliar items or a sensor, image_mc_below_threshold to a whole frame gone
+              wrong (see MMRNetCameraSilentFault), degraded_mode to a missing camera (see MMRNetModalityUnavailable).'
         - alert: MMRNetModalityUnavailable
           expr: |
             sum by (job, modality) (rate(mmrnet_modality_unavailable_total{job="mmrnet"}[1m])) / on (job) group_left sum by (job) (rate(mmrnet_segment_mode_total{job="mmrnet"}[1m])) > 0.5
