@@ -28,6 +28,7 @@ import json
 import sys
 from collections import defaultdict
 from collections.abc import Iterable, Iterator
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
@@ -166,21 +167,10 @@ def in_process(onnx: Path, threads: int) -> Any:
     except ModelLoadError as exc:
         print(f"note: {exc}; judging pick safety by MC instead", file=sys.stderr)
         settings, risk = Settings(model_path=onnx, safety_policy="mc"), None
-    threshold = (
-        settings.score_threshold
-        if settings.score_threshold is not None
-        else model.info.score_threshold
-    )
+    defaults = SegmentParams.defaults(settings, model.info.score_threshold)
 
     def segment(rgb: bytes, depth: bytes, intrinsics: dict) -> dict:
-        params = SegmentParams(
-            threshold,
-            settings.mc_mask_threshold,
-            settings.mc_box_threshold,
-            None,
-            False,
-            intrinsics=parse_intrinsics(intrinsics),
-        )
+        params = replace(defaults, intrinsics=parse_intrinsics(intrinsics))
         result = run_segment(model, settings, params, rgb, depth, "geometry-eval", risk)
         return json.loads(SegmentResponse.from_result(result, 0.0).model_dump_json())
 

@@ -27,7 +27,9 @@ def label_sets(text: str, name: str) -> set[frozenset[str]]:
     return out
 
 
-def fake_result(mode: Condition, risks: list[float | None]) -> Any:
+def fake_result(
+    mode: Condition, risks: list[float | None], rgb_sharpness: float | None = None
+) -> Any:
     """What ``Metrics.observe_segment`` reads of a SegmentResult."""
     mc = None
     if mode is Condition.FUSED:
@@ -45,6 +47,7 @@ def fake_result(mode: Condition, risks: list[float | None]) -> Any:
         objects=[SimpleNamespace(reasons=[], mc=None, risk=r) for r in risks],
         health=health,
         mc=mc,
+        rgb_sharpness=rgb_sharpness,
     )
 
 
@@ -66,6 +69,18 @@ def test_observe_segment_per_modality_and_risk() -> None:
     assert label_sets(text, "mmrnet_image_mc_score_count") == {frozenset({"kind"})}  # unchanged
     le = {float(x) for x in re.findall(r'mmrnet_modality_mc_score_bucket\{.*le="([0-9.]+)"', text)}
     assert le == set(MODALITY_MC_BUCKETS)
+
+
+def test_rgb_sharpness_is_observed_for_frames_that_have_it() -> None:
+    m = Metrics(0.5)
+    m.observe_segment(fake_result(Condition.FUSED, [0.1], rgb_sharpness=0.97))
+    m.observe_segment(fake_result(Condition.RGB_ONLY, [None], rgb_sharpness=0.41))
+    m.observe_segment(fake_result(Condition.DEPTH_ONLY, [None]))  # no usable RGB: nothing
+    text = m.render()[0].decode()
+    assert metric(text, "mmrnet_rgb_sharpness_count") == 2
+    assert metric(text, "mmrnet_rgb_sharpness_sum") == pytest.approx(1.38)
+    assert metric(text, "mmrnet_rgb_sharpness_bucket", le="0.45") == 1
+    assert label_sets(text, "mmrnet_rgb_sharpness_count") == {frozenset()}
 
 
 def test_capture_counters() -> None:

@@ -129,6 +129,7 @@ def result_of(image_mc_mask: float | None, risks: list[float | None], **kw: Any)
         model=SimpleNamespace(name="m", version="1.2.3", variant="gated"),
         params=kw.get("params", SimpleNamespace(depth_scale=None)),
         mode=SimpleNamespace(value="fused"),
+        calibration=kw.get("calibration"),
     )
 
 
@@ -171,18 +172,12 @@ def test_offer_needs_both_inputs(tmp_path: Path, uploads: dict[str, bytes]) -> N
 def test_intrinsics_when_the_request_has_them() -> None:
     from service.perception.geometry import Intrinsics
 
-    assert intrinsics_of(SimpleNamespace(params=SimpleNamespace(depth_scale=None))) is None
-    k = {"fx": 600, "fy": 601, "cx": 320, "cy": 240}
-    as_floats = {k_: float(v) for k_, v in k.items()}
-    assert intrinsics_of(SimpleNamespace(params=SimpleNamespace(intrinsics=k))) == as_floats
-    # the calibration the 3D stage used wins (it is at the upload size)
+    assert intrinsics_of(SimpleNamespace(calibration=None)) is None
+    # the calibration the 3D stage used, at the upload size
     calibration = SimpleNamespace(intrinsics=Intrinsics(600, 601, 320, 240, 640, 480))
-    assert intrinsics_of(SimpleNamespace(calibration=calibration, params=None)) == as_floats
-    # request intrinsics calibrated at twice the upload size are scaled like the 3D stage does
-    params = SimpleNamespace(intrinsics=Intrinsics(1200, 1202, 640.5, 480.5, 1280, 960))
-    scaled = intrinsics_of(SimpleNamespace(params=params, width=640, height=480))
-    assert scaled == {"fx": 600.0, "fy": 601.0, "cx": 320.0, "cy": 240.0}
-    assert intrinsics_of(SimpleNamespace(params=SimpleNamespace(intrinsics={"fx": 1.0}))) is None
+    assert intrinsics_of(SimpleNamespace(calibration=calibration)) == {
+        "fx": 600.0, "fy": 601.0, "cx": 320.0, "cy": 240.0
+    }  # fmt: skip
 
 
 # --- preparing the files ---------------------------------------------------------------------

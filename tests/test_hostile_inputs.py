@@ -14,6 +14,7 @@ import pytest
 from api_helpers import files_of, npy_bytes, png_bytes
 
 import service.dataplane.overlay as overlay_module
+import service.dataplane.overlay_masks as overlay_masks
 
 
 def npy_with_header(header: dict | str, payload: bytes = b"") -> bytes:
@@ -274,6 +275,6 @@ def test_overlay_box_decode_matches_pycocotools(height: int, width: int) -> None
     for rle in encode_rle(masks):
         full = mask_utils.decode(rle_for_pycocotools(rle))
         x, y, w, h = (int(v) for v in mask_utils.toBbox(rle_for_pycocotools(rle)))
-        box = overlay_module.decode_box(rle, x, y, w, h)
+        box = overlay_masks.decode_box(rle, x, y, w, h)
         np.testing.assert_array_equal(box, full[y : y + h, x : x + w])
-        np.testing.assert_array_equal(overlay_module.decode_box(rle, 0, 0, width, height), full)
+        np.testing.assert_array_equal(overlay_masks.decode_box(rle, 0, 0, width, height), full)

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from service.perception.preprocess import DepthRange
-from service.perception.sensor_health import Health, check_depth, check_rgb
+from service.perception.sensor_health import Health, check_depth, check_rgb, rgb_sharpness
 
 RNG = np.random.default_rng(0)
 
@@ -80,3 +80,17 @@ def test_depth_range_from_settings_counts_as_invalid() -> None:
 def test_missing() -> None:
     h = Health.missing("depth")
     assert (h.status, h.reason, h.ok) == ("missing", "missing", False)
+
+
+def test_rgb_sharpness_falls_with_blur_and_ignores_brightness_and_contrast() -> None:
+    """The sample scene: each blur lowers it, a gain and offset do not move it."""
+    import cv2
+
+    bgr = cv2.imread("tests/data/sample/rgb.png", cv2.IMREAD_COLOR)
+    rgb = cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
+    sharp = rgb_sharpness(rgb)
+    blurred = [rgb_sharpness(cv2.GaussianBlur(rgb, (0, 0), s)) for s in (1.0, 2.5, 4.0)]
+    assert sharp > 0.5 and blurred[0] < 0.7 * sharp and blurred[2] < blurred[1] < blurred[0]
+    dimmer = np.clip(0.6 * rgb.astype(np.float32) + 20, 0, 255).astype(np.uint8)
+    assert rgb_sharpness(dimmer) == pytest.approx(sharp, rel=0.05)
+    assert rgb_sharpness(np.full((40, 60, 3), 128, np.uint8)) == 0.0  # flat: no edges at all

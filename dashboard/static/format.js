@@ -41,7 +41,7 @@ export const VERDICT_COLOR = { safe: "#28b450", unsafe: "#e63232", degraded: "#f
 // The MMRNetUnsafeObjectRateHigh alert (docker/prometheus/alerts.yml): unsafe / objects over
 // 10 minutes above this fires (with at least UNSAFE_ALERT_MIN_OBJECTS objects). The browser
 // test checks these against the rule file.
-export const UNSAFE_RATE_ALERT = 0.3;
+export const UNSAFE_RATE_ALERT = 0.5;  // about 0.37 is normal at the bundled model's operating point
 export const UNSAFE_ALERT_WINDOW_S = 600;
 export const UNSAFE_ALERT_MIN_OBJECTS = 20;
 

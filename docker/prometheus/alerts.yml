@@ -26,6 +26,14 @@ groups:
         expr: >
           histogram_quantile(0.5,
             sum by (job, kind, modality, le) (rate(mmrnet_modality_mc_score_bucket{job="mmrnet"}[1d])))
+      # The RGB camera's edge sharpness, median over 10 minutes and over a day: the baseline
+      # MMRNetRGBBlurred compares the camera with.
+      - record: mmrnet:rgb_sharpness:median10m
+        expr: >
+          histogram_quantile(0.5, sum by (job, le) (rate(mmrnet_rgb_sharpness_bucket{job="mmrnet"}[10m])))
+      - record: mmrnet:rgb_sharpness:median1d
+        expr: >
+          histogram_quantile(0.5, sum by (job, le) (rate(mmrnet_rgb_sharpness_bucket{job="mmrnet"}[1d])))
       # Fraction of detected objects flagged not safe to pick, over 10 minutes.
       - record: mmrnet:unsafe_object_ratio:rate10m
         expr: >
@@ -90,8 +98,9 @@ groups:
 
       # A camera that is silently wrong (misregistered, blurred, covered, glare) passes its
       # health check, so MMRNetModalityUnavailable stays quiet; its S_m (how well its own
-      # pass agrees with the fused output) drops. Clean S_m differs by camera and model
-      # (bundled model: RGB ~0.44, depth ~0.60 mask), so each camera is compared with its own
+      # pass agrees with the fused output) drops. Clean S_m differs by camera, scene and model
+      # (bundled model, mask: RGB 0.77 / depth 0.74 on test, 0.67 / 0.69 on test-novel), so
+      # each camera is compared with its own
       # median over the last day, not with one fixed threshold. Any health-check failure of
       # that camera in the window silences this alert: the fault is then not silent.
       - alert: MMRNetCameraSilentFault
@@ -127,6 +136,38 @@ groups:
             {{ $labels.modality }} camera and check its calibration. If both cameras fire at
             once, the bin contents changed (new items) or the cameras' registration broke.
             Right after a model change the daily baseline still holds the old model's values.
+
+      # Blur (defocus, fog, a smeared lens) is the silent fault MC misses: the RGB-only pass
+      # degrades with the fused one, so they still agree (docs/study/silent_faults.md). The
+      # frame's edge sharpness sees it: on test-novel's simulated frames a 1 px blur takes the
+      # median to 0.41 of clean, heavy glare (6 patches) to 0.70; lens cover, colour cast and
+      # rolling exposure stay above 0.94. Its clean level depends on camera and scene, so, as
+      # for S_m, the camera is compared with its own median over the last day.
+      - alert: MMRNetRGBBlurred
+        expr: >
+          (
+            histogram_quantile(0.5, sum by (job, le) (rate(mmrnet_rgb_sharpness_bucket{job="mmrnet"}[10m])))
+            /
+            histogram_quantile(0.5, sum by (job, le) (rate(mmrnet_rgb_sharpness_bucket{job="mmrnet"}[1d])))
+          ) < 0.75
+          and on (job)
+          sum by (job) (increase(mmrnet_rgb_sharpness_count{job="mmrnet"}[10m])) >= 10
+          and on (job)
+          sum by (job) (increase(mmrnet_rgb_sharpness_count{job="mmrnet"}[1d])) >= 100
+        for: 10m
+        labels:
+          severity: warning
+        annotations:
+          summary: "RGB camera sharpness at {{ $value | humanizePercentage }} of its daily median"
+          description: >-
+            Over the last 10 minutes the median edge sharpness of the RGB frames (at least 10
+            usable frames) was {{ $value | humanizePercentage }} of its median over the last
+            day (threshold 75%), while they passed the sensor-health check. The camera is
+            probably out of focus, fogged or smeared, or large glare washes out its edges. MC
+            does not catch blur (both passes degrade alike) although it costs mask accuracy,
+            so pick_safe may pass objects it should not. Look at a recent overlay, clean the
+            lens and check its focus. A new bin content or lighting can move the level too;
+            the daily baseline then catches up within a day.
 
       - alert: MMRNetUnsafeObjectRateHigh
         # A healthy cell is not at zero: at the bundled model's operating point (risk >= 0.126)

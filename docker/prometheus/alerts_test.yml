@@ -225,6 +225,69 @@ tests:
         alertname: MMRNetModalityUnavailable
         exp_alerts: []
 
+  # ---------------------------------------------------------------- MMRNetRGBBlurred
+  # One RGB frame every 15 s. For the first hour its sharpness is in (0.75, 1.0], then in
+  # (0.25, 0.5]: at 85m the 10-minute median is 0.375 against a day median (240 sharp, 100
+  # blurred) of 0.75 + 0.25 * 70 / 240 = 0.823, a ratio of 45.57%.
+  - name: the RGB camera's sharpness dropping against its daily median fires
+    interval: 15s
+    input_series:
+      - series: 'mmrnet_rgb_sharpness_bucket{job="mmrnet", instance="mmrnet:8000", le="0.25"}'
+        values: '0x360'
+      - series: 'mmrnet_rgb_sharpness_bucket{job="mmrnet", instance="mmrnet:8000", le="0.5"}'
+        values: '0x240 1+1x119'
+      - series: 'mmrnet_rgb_sharpness_bucket{job="mmrnet", instance="mmrnet:8000", le="0.75"}'
+        values: '0x240 1+1x119'
+      - series: 'mmrnet_rgb_sharpness_bucket{job="mmrnet", instance="mmrnet:8000", le="1.0"}'
+        values: '0+1x360'
+      - series: 'mmrnet_rgb_sharpness_bucket{job="mmrnet", instance="mmrnet:8000", le="+Inf"}'
+        values: '0+1x360'
+      - series: 'mmrnet_rgb_sharpness_count{job="mmrnet", instance="mmrnet:8000"}'
+        values: '0+1x360'
+    alert_rule_test:
+      - eval_time: 55m       # sharp: quiet
+        alertname: MMRNetRGBBlurred
+        exp_alerts: []
+      - eval_time: 72m       # the drop is 12 minutes old: pending
+        alertname: MMRNetRGBBlurred
+        exp_alerts: []
+      - eval_time: 85m
+        alertname: MMRNetRGBBlurred
+        exp_alerts:
+          - exp_labels:
+              severity: warning
+              job: mmrnet
+            exp_annotations:
+              summary: "RGB camera sharpness at 45.57% of its daily median"
+              description: "Over the last 10 minutes the median edge sharpness of the RGB frames (at least 10 usable frames) was 45.57% of its median over the last day (threshold 75%), while they passed the sensor-health check. The camera is probably out of focus, fogged or smeared, or large glare washes out its edges. MC does not catch blur (both passes degrade alike) although it costs mask accuracy, so pick_safe may pass objects it should not. Look at a recent overlay, clean the lens and check its focus. A new bin content or lighting can move the level too; the daily baseline then catches up within a day."
+    promql_expr_test:
+      - expr: round(mmrnet:rgb_sharpness:median10m, 0.001)
+        eval_time: 85m
+        exp_samples:
+          - labels: '{job="mmrnet"}'
+            value: 0.375
+      - expr: round(mmrnet:rgb_sharpness:median1d, 0.001)
+        eval_time: 85m
+        exp_samples:
+          - labels: '{job="mmrnet"}'
+            value: 0.823
+
+  - name: a steadily soft RGB camera does not fire (its own baseline, not a fixed threshold)
+    interval: 15s
+    input_series:
+      - series: 'mmrnet_rgb_sharpness_bucket{job="mmrnet", instance="mmrnet:8000", le="0.25"}'
+        values: '0x360'
+      - series: 'mmrnet_rgb_sharpness_bucket{job="mmrnet", instance="mmrnet:8000", le="0.5"}'
+        values: '0+1x360'
+      - series: 'mmrnet_rgb_sharpness_bucket{job="mmrnet", instance="mmrnet:8000", le="+Inf"}'
+        values: '0+1x360'
+      - series: 'mmrnet_rgb_sharpness_count{job="mmrnet", instance="mmrnet:8000"}'
+        values: '0+1x360'
+    alert_rule_test:
+      - eval_time: 85m
+        alertname: MMRNetRGBBlurred
+        exp_alerts: []
+
   # ---------------------------------------------------------------- MMRNetCameraSilentFault
   # One fused request every 15 s, S_m (mask) per camera. For the first hour depth S_m is in
   # (0.5, 0.6], then in (0.3, 0.4]: at 85m its 10-minute median is 0.35 against a day median

@@ -34,14 +34,16 @@ detections (best mask IoU with ground truth < 0.5) that pick_safe still passes, 
 risk policy (per-object risk behind the frame guard) and under the MC policy (the service
 defaults to `{policy}`); *good blocked*: the good detections each blocks, the price of its
 caution. Faults marked * were held out of the pick
-risk's fit (`mmrnet fit-risk` fits on a share of faulted frames of the other families).
+risk's fit (`mmrnet fit-risk` fits on a share of faulted frames of the other families). The
+last column is not MC: a low edge sharpness of the RGB frame (`mmrnet_rgb_sharpness`, alert
+`MMRNetRGBBlurred`), for the fault MC misses.
 
 Clean: mask AP {clean_ap:.1f}; bad passed (risk / MC) {clean_pass}; good blocked {clean_block}.
 
 | fault | severity | caught by health | mask AP | bad passed (risk / MC) \
 | good blocked (risk / MC) | AUROC image MC | AUROC S_m of the faulted modality \
-| AUROC confidence |
-|---|---|---|---|---|---|---|---|---|
+| AUROC confidence | AUROC RGB sharpness |
+|---|---|---|---|---|---|---|---|---|---|
 """
 
 
@@ -108,7 +110,7 @@ def render_sweep(result: dict[str, Any], out: Path) -> None:
                 f"| {name}{held_out} | {severity} | {r['caught_by_health']:.0%} | "
                 f"{r['mask_ap']:.1f} | {_pair(r, 'bad_passed')} | {_pair(r, 'good_blocked')} | "
                 f"{_f(r['auroc_image_mc'])} | {_f(r['auroc_modality_mc'])} | "
-                f"{_f(r['auroc_confidence'])} |\n"
+                f"{_f(r['auroc_confidence'])} | {_f(r.get('auroc_rgb_sharpness'))} |\n"
             )
             labels.append(f"{name}\n{severity}")
             mc_auc.append(auroc_or_chance(r, "auroc_image_mc"))

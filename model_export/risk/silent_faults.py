@@ -170,7 +170,8 @@ SILENT_FAULTS: dict[str, SilentFault] = {
             "blur sigma {s:g} px",
             (1.0, 2.5, 4.0),
             rgb_blur,
-            note="A sharpness measure of the RGB frame would see it; the health check has none.",
+            note="The RGB frame's edge sharpness sees it (the table's last column; metric "
+            "mmrnet_rgb_sharpness, alert MMRNetRGBBlurred against the camera's own baseline).",
         ),
         SilentFault("rgb_glare", Modality.RGB, "{s:g} glare patches", (1, 3, 6), rgb_glare),
         SilentFault(

@@ -80,6 +80,8 @@ def frame_record(
         # The price of a verdict beside its catch: a policy that blocks all passes no bad one.
         record[f"bad_passed_{name}"] = int((~unsafe & bad).sum())
         record[f"good_blocked_{name}"] = int((unsafe & ~bad).sum())
+    if result.rgb_sharpness is not None:
+        record["rgb_sharpness"] = result.rgb_sharpness
     if fused and result.mc is not None:
         mask = result.mc.mask
         record["image_mc"] = mask.image_mc if mask.image_mc is not None else 0.0
@@ -147,6 +149,8 @@ def summarise(
         "auroc_image_mc": separation(clean, fused, "image_mc"),
         "auroc_modality_mc": separation(clean, fused, f"s_{m.value}"),
         "auroc_confidence": separation([r for r in clean if r["fused"]], fused, "mean_confidence"),
+        # Not MC: the frame's own edge sharpness (every frame with usable RGB).
+        "auroc_rgb_sharpness": separation(clean, faulted, "rgb_sharpness"),
     }
 
 
@@ -212,7 +216,9 @@ def sweep(
         "scenes": len(dataset),
         # Clean against clean: no AUROC to speak of.
         "clean": summarise(root, ids, clean, clean, Modality.RGB, policies)
-        | dict.fromkeys(("auroc_image_mc", "auroc_modality_mc", "auroc_confidence")),
+        | dict.fromkeys(
+            ("auroc_image_mc", "auroc_modality_mc", "auroc_confidence", "auroc_rgb_sharpness")
+        ),
         "verdict_rule": {"separates": SEPARATES, "harmless_ap": HARMLESS_AP},
         "faults": {},
     }

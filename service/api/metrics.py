@@ -31,6 +31,10 @@ MC_BUCKETS = (0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9, 0.95, 1.0)
 # medians: RGB 0.77 / depth 0.74 on test, 0.67 / 0.69 on test-novel) and the silent-fault alert
 # compares a camera with its own baseline, so the median must resolve a 20 % drop: 0.05 steps.
 MODALITY_MC_BUCKETS = tuple(round(0.05 * k, 2) for k in range(1, 21))
+# RGB edge sharpness (sensor_health.rgb_sharpness): clean simulated frames sit near 1.0 (5-95%:
+# 0.89-1.11 on test-novel), a 1 px blur takes them to 0.4; the blur alert compares a camera's
+# 10-minute median with its daily one, so 0.05 steps where frames live, coarser above.
+SHARPNESS_BUCKETS = (*(round(0.05 * k, 2) for k in range(1, 31)), 1.75, 2.0, 2.5, 3.0)
 # Pick risk is a probability whose operating point sits low (bundled model: 0.126): finer there.
 RISK_BUCKETS = (0.01, 0.025, 0.05, 0.075, 0.1, 0.125, 0.15, 0.2, 0.25, 0.3, 0.4, 0.5, 0.6)
 RISK_BUCKETS += (0.7, 0.8, 0.9, 1.0)
@@ -88,6 +92,12 @@ class Metrics:
             "Per-modality image consistency S_m (a camera's pass against the fused output)",
             ["kind", "modality"],
             buckets=MODALITY_MC_BUCKETS,
+            registry=reg,
+        )
+        self.rgb_sharpness = Histogram(
+            p + "rgb_sharpness",
+            "Edge sharpness of each usable RGB frame (mean |Laplacian| / mean gradient)",
+            buckets=SHARPNESS_BUCKETS,
             registry=reg,
         )
         self.object_risk = Histogram(
@@ -177,6 +187,8 @@ class Metrics:
                 self.object_mc.labels("mask").observe(obj.mc.mask)
             if obj.risk is not None and result.mode is Condition.FUSED:
                 self.object_risk.observe(obj.risk)
+        if result.rgb_sharpness is not None:
+            self.rgb_sharpness.observe(result.rgb_sharpness)
         mc = result.mc
         if mc is not None and mc.box.image_mc is not None and mc.mask.image_mc is not None:
             self.image_mc.labels("box").observe(mc.box.image_mc)

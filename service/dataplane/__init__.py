@@ -15,8 +15,8 @@ response from the :class:`~service.dataplane.result.SegmentResult`.
 - ``geometry``: the 3D step (calibration, centroid, extent, pick point per object; pick order)
 - ``segment``: the steps in order (``run_segment``)
 - ``result``: the request's params and result
-- ``overlay``: the PNG overlay (``overlay_verdict``: its operator view); ``window``: the last N
-  results, for the dashboard
+- ``overlay``: the PNG overlay (``overlay_verdict``: its operator view; ``overlay_masks``: what
+  both draw with); ``window``: the last N results, for the dashboard
 - ``capture``: the optional capture of flagged and sampled requests (``capture_store``: its
   bounded folder in the dataset layout)
 - ``timing``: wall time per stage; ``errors``: the dataplane's errors

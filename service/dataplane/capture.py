@@ -124,25 +124,13 @@ def flagged_reasons(result: SegmentResult, mc_threshold: float, risk_threshold: 
     return reasons
 
 
-def intrinsics_of(result: object) -> dict[str, float] | None:
-    """The camera intrinsics the request's 3D used, at the upload size (``fx, fy, cx, cy``), or
-    None: the layout stores them "if known".
-
-    Read by name (``result.calibration``, else ``result.params.intrinsics``): capture does not
-    depend on the 3D stage, and a scene without intrinsics is still a valid scene."""
-    value = getattr(getattr(result, "calibration", None), "intrinsics", None)
-    if value is None:
-        value = getattr(getattr(result, "params", None), "intrinsics", None)
-        at_size = getattr(value, "at_size", None)
-        if callable(at_size):  # calibrated at another size: as the 3D stage scales them
-            value = at_size(getattr(result, "width", None), getattr(result, "height", None))
-    if value is None:
+def intrinsics_of(result: SegmentResult) -> dict[str, float] | None:
+    """The camera intrinsics the request was calibrated with, at the upload size (``fx, fy,
+    cx, cy``: the request's or the settings', as the 3D stage scaled them), or None: the layout
+    stores them "if known"."""
+    if result.calibration is None:
         return None
-    get = value.get if isinstance(value, Mapping) else lambda k: getattr(value, k, None)
-    out = {k: get(k) for k in ("fx", "fy", "cx", "cy")}
-    if any(v is None for v in out.values()):
-        return None
-    return {k: float(v) for k, v in out.items()}
+    return {k: float(v) for k, v in result.calibration.intrinsics.as_dict().items()}
 
 
 def _png(img: np.ndarray) -> bytes:

@@ -118,7 +118,11 @@ def geometry_params(
 
 
 def _paste_sampled(
-    box: np.ndarray, prob: np.ndarray, window: tuple[int, int, int, int], scale, step: int
+    box: np.ndarray,
+    prob: np.ndarray,
+    window: tuple[int, int, int, int],
+    scale: tuple[float, float],
+    step: int,
 ) -> np.ndarray:
     """``paste_mask(box, prob, window, scale=scale)[::step, ::step]``, computed at the step:
     the same affine map (box-frame grid to window pixel centres, as RoIAlign samples) divided

@@ -30,7 +30,13 @@ from service.perception.preprocess import (
     normalize_rgb,
     preprocess_depth,
 )
-from service.perception.sensor_health import Health, HealthThresholds, check_depth, check_rgb
+from service.perception.sensor_health import (
+    Health,
+    HealthThresholds,
+    check_depth,
+    check_rgb,
+    rgb_sharpness,
+)
 from service.settings import Settings
 
 R = TypeVar("R")
@@ -80,6 +86,8 @@ class ModalityInput:
     timer: StageTimer = field(default_factory=StageTimer)
     # Depth only: the decoded map registered to the upload size (metres), for the 3D stage.
     registered: np.ndarray | None = None
+    # RGB only: edge sharpness of the frame at the model size (sensor_health.rgb_sharpness).
+    sharpness: float | None = None
 
 
 def rgb_input(
@@ -98,7 +106,9 @@ def rgb_input(
         letterbox = Letterbox.fit(*frame, model.input_width, model.input_height)
         small = letterbox.apply(rgb, p.letterbox_rgb_pad)
         model_input = normalize_rgb(small, p.rgb_mean, p.rgb_std) if health.ok else None
-    return ModalityInput(health, frame, letterbox, small, model_input, t)
+    with t("health"):  # at the model size, unpadded: what the model sees, and 4x cheaper
+        sharpness = rgb_sharpness(letterbox.content(small)) if health.ok else None
+    return ModalityInput(health, frame, letterbox, small, model_input, t, sharpness=sharpness)
 
 
 def depth_input(

@@ -13,13 +13,14 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
-from service.dataplane.overlay import _contours, _mask_crop, overlay_size
+from service.dataplane.overlay_masks import mask_contours, mask_crop, overlay_size
 from service.dataplane.result import ObjectResult, SegmentResult, Verdict
 from service.dataplane.safety import primary_reason
 from service.perception.calibration import Intrinsics, project
 from service.perception.geometry import PickPoint
 
-VERDICT_COLOUR: dict[Verdict, tuple[int, int, int]] = {
+Colour = tuple[int, int, int]  # RGB
+VERDICT_COLOUR: dict[Verdict, Colour] = {
     "safe": (40, 180, 80),
     "unsafe": (230, 50, 50),
     "degraded": (240, 165, 0),
@@ -67,12 +68,14 @@ def _footprint(pick: PickPoint, intr: Intrinsics, s: tuple[float, float]) -> np.
     return np.round(px).astype(np.int32).reshape(-1, 1, 2)
 
 
-def _text(img: np.ndarray, text: str, org: tuple[int, int], scale: float, colour, thick: int):
+def _text(
+    img: np.ndarray, text: str, org: tuple[int, int], scale: float, colour: Colour, thick: int
+) -> None:
     cv2.putText(img, text, org, FONT, scale, DARK, thick + 2, cv2.LINE_AA)
     cv2.putText(img, text, org, FONT, scale, colour, thick, cv2.LINE_AA)
 
 
-def _badge(img: np.ndarray, centre: tuple[int, int], label: str, scale: float, thick: int):
+def _badge(img: np.ndarray, centre: tuple[int, int], label: str, scale: float, thick: int) -> None:
     (tw, th), _ = cv2.getTextSize(label, FONT, scale, thick)
     r = max(tw, th) // 2 + 3 * thick
     cv2.circle(img, centre, r + thick, DARK, -1, cv2.LINE_AA)
@@ -120,7 +123,13 @@ def _legend_corner(cover: np.ndarray, w: int, h: int) -> tuple[int, int]:
     return min(corners, key=lambda c: int(cover[c[1] : c[1] + h, c[0] : c[0] + w].sum()))
 
 
-def _legend(img: np.ndarray, cover: np.ndarray, lines: list[tuple[str, tuple]], scale, thick):
+def _legend(
+    img: np.ndarray,
+    cover: np.ndarray,
+    lines: list[tuple[str, Colour | None]],  # None: no swatch
+    scale: float,
+    thick: int,
+) -> None:
     """Lines of (text, colour swatch) in a translucent dark box."""
     if not lines:
         return
@@ -154,7 +163,7 @@ def render_verdicts(result: SegmentResult, max_side: int | None = None) -> bytes
     thin = max(1, round(min(out_w, out_h) / 480))
     scale = 0.36 * thin + 0.06 * (min(out_w, out_h) >= 360)
 
-    crops = [_mask_crop(o.rle, sx, sy, (out_w, out_h)) for o in result.objects]
+    crops = [mask_crop(o.rle, sx, sy, (out_w, out_h)) for o in result.objects]
     fill = img.copy()
     cover = np.zeros((out_h, out_w), bool)
     for o, (crop, x0, y0) in zip(result.objects, crops, strict=True):
@@ -164,11 +173,11 @@ def render_verdicts(result: SegmentResult, max_side: int | None = None) -> bytes
             cover[y0 : y0 + crop.shape[0], x0 : x0 + crop.shape[1]] |= on
     img[cover] = ((1 - FILL_ALPHA) * img[cover] + FILL_ALPHA * fill[cover]).astype(np.uint8)
     for o, (crop, x0, y0) in zip(result.objects, crops, strict=True):
-        cv2.drawContours(img, _contours(crop, x0, y0), -1, VERDICT_COLOUR[o.verdict], thin)
+        cv2.drawContours(img, mask_contours(crop, x0, y0), -1, VERDICT_COLOUR[o.verdict], thin)
 
     rank = {obj_id: k + 1 for k, obj_id in enumerate(result.pick_order)}
     intr = result.calibration.intrinsics if result.calibration is not None else None
-    lines: list[tuple[str, tuple | None]] = []
+    lines: list[tuple[str, Colour | None]] = []
     groups: dict[tuple[str, Verdict], list[int]] = {}
     for o, (crop, x0, y0) in zip(result.objects, crops, strict=True):
         pick = o.geometry.pick if o.geometry is not None else None

@@ -107,6 +107,7 @@ class SegmentResult:
     # Why no object has 3D ("no_depth", "no_intrinsics"); None when the 3D stage ran.
     geometry_unavailable: str | None = None
     pick_order: list[int] = field(default_factory=list)  # object ids, first pick first
+    rgb_sharpness: float | None = None  # the RGB frame's edge sharpness; None: no usable RGB
 
     @property
     def timings(self) -> dict[str, float]:

@@ -198,4 +198,5 @@ def run_segment(
         calibration=calibration,
         geometry_unavailable=unavailable,
         pick_order=order,
+        rgb_sharpness=rgb.sharpness,
     )

@@ -116,3 +116,20 @@ def check_depth(
             f"depth is constant (range {spread * 1000:.2f} mm)",
         )
     return Health(Modality.DEPTH, "ok")
+
+
+def rgb_sharpness(rgb: np.ndarray) -> float:
+    """How crisp an RGB frame's edges are: the mean |Laplacian| of its grey image over its
+    mean gradient magnitude (uint8 [H, W, 3]; 0 for a flat frame).
+
+    Blur weakens the second derivative faster than the first, and the ratio ignores contrast
+    and brightness, so it falls when a lens defocuses or fogs while the frame stays plausible.
+    Not a health check: its clean level depends on the camera and the scene, so it is watched
+    against the camera's own history (``mmrnet_rgb_sharpness``, alert ``MMRNetRGBBlurred``).
+    """
+    grey = cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY).astype(np.float32)
+    laplacian = float(np.abs(cv2.Laplacian(grey, cv2.CV_32F, ksize=3)).mean())
+    gradient = float(
+        cv2.magnitude(cv2.Sobel(grey, cv2.CV_32F, 1, 0), cv2.Sobel(grey, cv2.CV_32F, 0, 1)).mean()
+    )
+    return laplacian / gradient if gradient > 1e-6 else 0.0

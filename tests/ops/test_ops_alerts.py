@@ -50,6 +50,7 @@ EXPECTED_ALERTS = {
     "MMRNetTargetMissing",
     "MMRNetImageMCLow",
     "MMRNetCameraSilentFault",
+    "MMRNetRGBBlurred",
     "MMRNetUnsafeObjectRateHigh",
     "MMRNetModalityUnavailable",
     "MMRNetLatencyP95High",

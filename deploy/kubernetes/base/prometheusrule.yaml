@@ -28,6 +28,12 @@ spec:
           expr: |
             histogram_quantile(0.5,
               sum by (job, kind, modality, le) (rate(mmrnet_modality_mc_score_bucket{job="mmrnet"}[1d])))
+        - record: mmrnet:rgb_sharpness:median10m
+          expr: |
+            histogram_quantile(0.5, sum by (job, le) (rate(mmrnet_rgb_sharpness_bucket{job="mmrnet"}[10m])))
+        - record: mmrnet:rgb_sharpness:median1d
+          expr: |
+            histogram_quantile(0.5, sum by (job, le) (rate(mmrnet_rgb_sharpness_bucket{job="mmrnet"}[1d])))
         - record: mmrnet:unsafe_object_ratio:rate10m
           expr: |
             sum by (job) (rate(mmrnet_unsafe_objects_total{job="mmrnet"}[10m])) / sum by (job) (rate(mmrnet_objects_total{job="mmrnet"}[10m]))
@@ -104,6 +110,26 @@ spec:
               its calibration. If both cameras fire at once, the bin contents changed (new items)
               or the cameras'' registration broke. Right after a model change the daily baseline still
               holds the old model''s values.'
+        - alert: MMRNetRGBBlurred
+          expr: |
+            (
+              histogram_quantile(0.5, sum by (job, le) (rate(mmrnet_rgb_sharpness_bucket{job="mmrnet"}[10m])))
+              /
+              histogram_quantile(0.5, sum by (job, le) (rate(mmrnet_rgb_sharpness_bucket{job="mmrnet"}[1d])))
+            ) < 0.75 and on (job) sum by (job) (increase(mmrnet_rgb_sharpness_count{job="mmrnet"}[10m])) >= 10 and on (job) sum by (job) (increase(mmrnet_rgb_sharpness_count{job="mmrnet"}[1d])) >= 100
+          for: 10m
+          labels:
+            severity: warning
+          annotations:
+            summary: RGB camera sharpness at {{ $value | humanizePercentage }} of its daily median
+            description: Over the last 10 minutes the median edge sharpness of the RGB frames (at
+              least 10 usable frames) was {{ $value | humanizePercentage }} of its median over the
+              last day (threshold 75%), while they passed the sensor-health check. The camera is probably
+              out of focus, fogged or smeared, or large glare washes out its edges. MC does not catch
+              blur (both passes degrade alike) although it costs mask accuracy, so pick_safe may pass
+              objects it should not. Look at a recent overlay, clean the lens and check its focus.
+              A new bin content or lighting can move the level too; the daily baseline then catches
+              up within a day.
         - alert: MMRNetUnsafeObjectRateHigh
           expr: |
             sum by (job) (rate(mmrnet_unsafe_objects_total{job="mmrnet"}[10m])) / sum by (job) (rate(mmrnet_objects_total{job="mmrnet"}[10m])) > 0.5 and on (job) sum by (job) (increase(mmrnet_objects_total{job="mmrnet"}[10m])) >= 20
