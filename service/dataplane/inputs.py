@@ -106,7 +106,9 @@ def rgb_input(
         letterbox = Letterbox.fit(*frame, model.input_width, model.input_height)
         small = letterbox.apply(rgb, p.letterbox_rgb_pad)
         model_input = normalize_rgb(small, p.rgb_mean, p.rgb_std) if health.ok else None
-    with t("health"):  # at the model size, unpadded: what the model sees, and 4x cheaper
+    # At the model size, unpadded: what the model sees. ~1 ms (240x320, one thread), in the
+    # RGB chain, which runs beside the slower depth chain (bench_service: 10.5 vs 11.6 ms).
+    with t("health"):
         sharpness = rgb_sharpness(letterbox.content(small)) if health.ok else None
     return ModalityInput(health, frame, letterbox, small, model_input, t, sharpness=sharpness)
 
