@@ -64,7 +64,7 @@ def uploads() -> dict[str, bytes]:
 def config(root: Path, **kw: Any) -> CaptureConfig:
     base: dict[str, Any] = {
         "root": root,
-        "mc_threshold": 0.5,
+        "image_mc_threshold": 0.5,
         "risk_threshold": 0.5,
         "sample_fraction": 0.0,
         "max_count": 100,

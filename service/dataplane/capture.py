@@ -68,7 +68,7 @@ class CaptureConfig:
     """The capture's settings (``MMRNET_CAPTURE_*``)."""
 
     root: Path
-    mc_threshold: float  # image mask MC below this: low_mc
+    image_mc_threshold: float  # image mask MC below this: low_mc
     risk_threshold: float  # any object's risk at or above this: high_risk
     sample_fraction: float  # share of the other requests kept
     max_count: int
@@ -84,7 +84,7 @@ class CaptureConfig:
             return None
         return cls(
             root=s.capture_dir,
-            mc_threshold=s.capture_mc_threshold,
+            image_mc_threshold=s.capture_mc_threshold,
             risk_threshold=s.capture_risk_threshold,
             sample_fraction=s.capture_sample_fraction,
             max_count=s.capture_max_count,
@@ -112,12 +112,14 @@ class CaptureItem:
     intrinsics: dict[str, float] | None = None
 
 
-def flagged_reasons(result: SegmentResult, mc_threshold: float, risk_threshold: float) -> list[str]:
+def flagged_reasons(
+    result: SegmentResult, image_mc_threshold: float, risk_threshold: float
+) -> list[str]:
     """``low_mc`` and/or ``high_risk`` for ``result`` (the rule, without the sampling, whose
     reason is ``sampled``); the first labels ``mmrnet_captured_total``."""
     reasons = []
     mc = result.mc
-    if mc is not None and mc.mask.image_mc is not None and mc.mask.image_mc < mc_threshold:
+    if mc is not None and mc.mask.image_mc is not None and mc.mask.image_mc < image_mc_threshold:
         reasons.append("low_mc")
     if any(o.risk is not None and o.risk >= risk_threshold for o in result.objects):
         reasons.append("high_risk")
@@ -310,7 +312,9 @@ class Capture:
     ) -> str | None:
         """Queue ``result`` for capture if the rule picks it; the reason it was queued under,
         or None. Cheap and never blocking: called on the request path."""
-        reasons = flagged_reasons(result, self.config.mc_threshold, self.config.risk_threshold)
+        reasons = flagged_reasons(
+            result, self.config.image_mc_threshold, self.config.risk_threshold
+        )
         if not reasons and self._rng.random() < self.config.sample_fraction:
             reasons = ["sampled"]
         if not reasons:
