@@ -72,11 +72,12 @@ def detections_at(pass_output: PassOutput, threshold: float, letterbox: Letterbo
 def kept(
     pass_output: PassOutput, threshold: float, letterbox: Letterbox
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Which detections of a pass are objects, and their boxes: (indices into the pass,
+    """Which detections of a pass may be objects, and their boxes: (indices into the pass,
     boxes relative to the letterbox's content, boxes in image pixels clipped to the image).
 
     Kept: score >= ``threshold`` and a box that is not empty once clipped to the image (a
-    detection in the letterbox's padding is not an object)."""
+    detection in the letterbox's padding is not an object). ``detections_at`` then also drops
+    those whose mask covers no pixel."""
     keep = np.flatnonzero(pass_output.scores >= threshold)
     sy, sx = letterbox.scale
     raw_boxes = letterbox.to_content(pass_output.boxes[keep])
