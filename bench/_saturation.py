@@ -15,7 +15,7 @@ import os
 import resource
 import threading
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
@@ -48,6 +48,15 @@ def own_cpu_s() -> float:
     return usage.ru_utime + usage.ru_stime
 
 
+def in_threads(worker: Callable[[int], None], n: int) -> None:
+    """``worker(0)`` ... ``worker(n - 1)`` on ``n`` threads at once, until all return."""
+    threads = [threading.Thread(target=worker, args=(k,)) for k in range(n)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+
+
 def raw_model_rate(
     model: OnnxModel, concurrency: int, seconds: float, inputs: tuple[np.ndarray, np.ndarray]
 ) -> Rate:
@@ -64,11 +73,7 @@ def raw_model_rate(
             runs[k] += 1
 
     cpu0, t0 = time.process_time(), time.perf_counter()
-    ts = [threading.Thread(target=worker, args=(k,)) for k in range(concurrency)]
-    for t in ts:
-        t.start()
-    for t in ts:
-        t.join()
+    in_threads(worker, concurrency)
     wall, cpu = time.perf_counter() - t0, time.process_time() - cpu0
     return Rate(sum(runs) / wall, cpu / max(sum(runs), 1))
 
@@ -122,7 +127,7 @@ def http_rate(base: str, pid: int, files: dict, seconds: float, clients: int) ->
     lock = threading.Lock()
     stop = time.perf_counter() + seconds
 
-    def worker() -> None:
+    def worker(_: int) -> None:
         conn = http.client.HTTPConnection(url.hostname or "127.0.0.1", url.port, timeout=30)
         try:
             while time.perf_counter() < stop:
@@ -135,11 +140,7 @@ def http_rate(base: str, pid: int, files: dict, seconds: float, clients: int) ->
             conn.close()
 
     server0, client0, t0 = process_cpu_s(pid), own_cpu_s(), time.perf_counter()
-    ts = [threading.Thread(target=worker) for _ in range(clients)]
-    for t in ts:
-        t.start()
-    for t in ts:
-        t.join()
+    in_threads(worker, clients)
     wall = time.perf_counter() - t0
     answered = max(codes.get(200, 0), 1)
     return Rate(

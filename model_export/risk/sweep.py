@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import functools
 import io
 import json
 from collections import defaultdict
@@ -159,10 +160,7 @@ def verdict(family: Mapping[str, Any], clean_ap: float) -> dict[str, Any]:
     ``separated``, ``harmless`` (not separated, but it costs < ``HARMLESS_AP`` mask AP) or
     ``missed`` (it costs the masks and MC does not see it)."""
     severity, r = list(family["severities"].items())[-1]
-
-    def auroc(key: str) -> float:
-        return auroc_or_chance(r, key)
-
+    auroc = functools.partial(auroc_or_chance, r)
     signals = {"image MC": auroc("auroc_image_mc"), "S_m": auroc("auroc_modality_mc")}
     signal = max(signals, key=signals.__getitem__)
     margin = signals[signal] - auroc("auroc_confidence")

@@ -60,7 +60,7 @@ class CloseDelimiter:
         async for chunk in chunks:
             if not self.seen:
                 self.seen = self.delimiter in self._tail + chunk[:keep] or self.delimiter in chunk
-                self._tail = (self._tail + chunk)[-keep:]
+                self._tail = (self._tail + chunk[-keep:])[-keep:]  # no copy of the chunk
             yield chunk
 
 

@@ -59,6 +59,30 @@ def raw_response(status: int, reason: str, code: str, message: str) -> bytes:
     return head.encode("ascii") + body
 
 
+def closing_json_headers(body: bytes) -> list[tuple[bytes, bytes]]:
+    """The headers of a JSON error ``body`` after which the connection closes."""
+    return [
+        (b"content-type", b"application/json"),
+        (b"content-length", str(len(body)).encode()),
+        (b"connection", b"close"),
+    ]
+
+
+async def send_closing_error(
+    send: Send,
+    status: int,
+    code: str,
+    message: str,
+    extra_headers: list[tuple[bytes, bytes]] | None = None,
+) -> None:
+    """The service's error JSON as an ASGI response that closes the connection (the request's
+    body is left unread)."""
+    body = error_json(code, message)
+    headers = [*closing_json_headers(body), *(extra_headers or [])]
+    await send({"type": "http.response.start", "status": status, "headers": headers})
+    await send({"type": "http.response.body", "body": body})
+
+
 class GuardedH11Protocol(H11Protocol):
     """``H11Protocol`` plus a header timeout, JSON 400s and the connection-limit mark."""
 
@@ -124,11 +148,7 @@ class GuardedH11Protocol(H11Protocol):
     # --- protocol errors --------------------------------------------------------------------
     def send_400_response(self, msg: str) -> None:
         body = error_json("malformed_http", f"invalid HTTP request: {msg}")
-        headers = [
-            (b"content-type", b"application/json"),
-            (b"content-length", str(len(body)).encode()),
-            (b"connection", b"close"),
-        ]
+        headers = closing_json_headers(body)
         self._cancel_header_timer()
         response = h11.Response(status_code=400, headers=headers, reason=b"Bad Request")
         try:
@@ -150,17 +170,13 @@ class ConnectionLimitMiddleware:
         if scope["type"] != "http" or not scope.get("state", {}).get(OVER_LIMIT):
             await self.app(scope, receive, send)
             return
-        body = error_json(
-            "too_many_connections", "server busy: too many open connections; retry later"
+        await send_closing_error(
+            send,
+            503,
+            "too_many_connections",
+            "server busy: too many open connections; retry later",
+            [(b"retry-after", self.retry_after)],
         )
-        headers = [
-            (b"content-type", b"application/json"),
-            (b"content-length", str(len(body)).encode()),
-            (b"connection", b"close"),
-            (b"retry-after", self.retry_after),
-        ]
-        await send({"type": "http.response.start", "status": 503, "headers": headers})
-        await send({"type": "http.response.body", "body": body})
 
 
 def head_bytes(scope: Scope) -> int:
@@ -180,15 +196,10 @@ class HeadSizeMiddleware:
         if scope["type"] != "http" or (size := head_bytes(scope)) <= self.max_bytes:
             await self.app(scope, receive, send)
             return
-        body = error_json(
+        await send_closing_error(
+            send,
+            400,
             "malformed_http",
             f"invalid HTTP request: request line and headers take {size} bytes, more than the "
             f"limit of {self.max_bytes}",
         )
-        headers = [
-            (b"content-type", b"application/json"),
-            (b"content-length", str(len(body)).encode()),
-            (b"connection", b"close"),
-        ]
-        await send({"type": "http.response.start", "status": 400, "headers": headers})
-        await send({"type": "http.response.body", "body": body})

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 from collections.abc import Mapping
 from dataclasses import dataclass
+from itertools import compress
 
 import numpy as np
 
@@ -56,14 +57,9 @@ def detections_at(pass_output: PassOutput, threshold: float, letterbox: Letterbo
     rles, areas = masks_to_rles(raw_boxes, probs, height, width, letterbox.scale)
     # A mask that covers no pixel of the image is no object: a sliver of a box at an extreme
     # aspect ratio (an attack's 4096x1 upload returned one with area 0).
-    if not (nonempty := areas > 0).all():
-        keep, boxes, probs, areas = (
-            keep[nonempty],
-            boxes[nonempty],
-            probs[nonempty],
-            areas[nonempty],
-        )
-        rles = [r for r, ok in zip(rles, nonempty, strict=True) if ok]
+    nonempty = areas > 0
+    keep, boxes, probs, areas = keep[nonempty], boxes[nonempty], probs[nonempty], areas[nonempty]
+    rles = list(compress(rles, nonempty))
     confidence, uncertainty = mask_quality(probs)
     scores = pass_output.scores[keep].astype(np.float32)
     return Detections(boxes, scores, rles, areas, confidence, uncertainty, keep)
