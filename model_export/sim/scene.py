@@ -99,7 +99,11 @@ class SceneSimulator:
         p.setGravity(0, 0, -9.81, physicsClientId=c)
         p.setTimeStep(TIMESTEP_S, physicsClientId=c)
         # Fewer solver iterations than the default 50: a settling pile does not need precision.
-        p.setPhysicsEngineParameter(numSolverIterations=10, physicsClientId=c)
+        # Overlapping contact pairs in a fixed order (generator v3): otherwise the order depends
+        # on what the world held before, and a worker's history leaks into a settling pile.
+        p.setPhysicsEngineParameter(
+            numSolverIterations=10, deterministicOverlappingPairs=1, physicsClientId=c
+        )
         plane = p.loadURDF(
             os.path.join(self.data_path, "plane.urdf"), [0, 0, -0.001], physicsClientId=c
         )

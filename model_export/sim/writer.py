@@ -27,7 +27,7 @@ import numpy as np
 
 from model_export.sim.pools import SPLITS, check_size, pool_description
 
-FORMAT_VERSION = 2  # bump when a change would make old sidecars inconsistent with new scenes
+FORMAT_VERSION = 3  # bump when a change would make old sidecars inconsistent with new scenes
 PARTS_DIR = ".parts"
 
 
