@@ -8,6 +8,7 @@ torch and onnx are imported by the functions that use them.
 
 from __future__ import annotations
 
+import copy
 from collections.abc import Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -19,6 +20,7 @@ from model_export.data.dataset import BinPickingDataset
 from model_export.evaluation import presence_of
 from model_export.predict import OnnxPredictor, TorchPredictor
 from service.contract import CONDITIONS, GATE_OUTPUT, INPUT_NAMES, Condition, output_names
+from service.perception.letterbox import INPUT_STRIDE
 from service.perception.preprocess import METADATA_KEY, PreprocessParams
 
 if TYPE_CHECKING:
@@ -70,12 +72,21 @@ def graph_outputs(model: MMRNet, conditions: Sequence[Condition]) -> list[str]:
 def export_onnx(
     model: MMRNet, out: Path, passes: Sequence[Condition | str], name: str, version: str
 ) -> None:
-    """Export ``model`` running ``passes`` (conditions, or their ONNX prefixes) to ``out``."""
+    """Export ``model`` running ``passes`` (conditions, or their ONNX prefixes) to ``out``.
+
+    A pretrained trunk's frozen BatchNorm is folded into its convolutions first (the graph has
+    no normalisation node in the trunks); a model of dynamic input size gets a graph whose
+    height and width are free (``input_stride`` in the metadata says what they must divide by).
+    """
     import onnx
     import torch
 
     c = model.config
     conditions = tuple(condition_of(p) for p in passes)
+    if c.pretrained:
+        from model_export.model.efficientnet_lite import fold_batchnorm
+
+        model = fold_batchnorm(copy.deepcopy(model))
     graph = export_graph(model, conditions)
     inputs = (
         torch.zeros(1, 3, c.input_height, c.input_width),
@@ -88,6 +99,9 @@ def export_onnx(
         for condition in conditions
         for n in output_names((condition,))
     }
+    dynamic_axes: dict[str, dict[int, str]] = {n: {0: count} for n, count in counts.items()}
+    if c.dynamic_input:
+        dynamic_axes |= {n: {2: "height", 3: "width"} for n in INPUT_NAMES[:2]}
     out.parent.mkdir(parents=True, exist_ok=True)
     torch.onnx.export(
         graph,
@@ -97,7 +111,7 @@ def export_onnx(
         opset_version=OPSET,
         input_names=list(INPUT_NAMES),
         output_names=names,
-        dynamic_axes={n: {0: count} for n, count in counts.items()},
+        dynamic_axes=dynamic_axes,
     )
     proto = onnx.load(str(out))
     metadata = {
@@ -106,6 +120,9 @@ def export_onnx(
         "variant": c.variant,
         "input_height": str(c.input_height),
         "input_width": str(c.input_width),
+        # Dynamic input: the short side the model was trained at is input_height's, the
+        # upload's aspect ratio is kept, and the size is padded to a multiple of input_stride.
+        **({"input_stride": str(INPUT_STRIDE)} if c.dynamic_input else {}),
         "mask_size": str(MASK_SIZE),
         "score_threshold": str(c.score_threshold),
         # The graph's passes by their ONNX prefixes, as deployed models have them.
@@ -124,7 +141,10 @@ def verify_parity(model: MMRNet, onnx_path: Path, data: Path, scenes: int) -> di
     """Largest onnxruntime-vs-eager differences over scenes x input conditions."""
     c = model.config
     eager, onnx = TorchPredictor(model), OnnxPredictor(onnx_path)
-    dataset = BinPickingDataset(data, (c.input_height, c.input_width), limit=scenes)
+    short_side = min(c.input_height, c.input_width) if c.dynamic_input else None
+    dataset = BinPickingDataset(
+        data, (c.input_height, c.input_width), limit=scenes, short_side=short_side
+    )
     worst = {"boxes_px": 0.0, "scores": 0.0, "masks": 0.0, "count_mismatches": 0}
     for i in range(len(dataset)):
         sample = dataset[i]

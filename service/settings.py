@@ -79,6 +79,9 @@ class Settings(BaseSettings):
     # Same aspect ratio within this relative tolerance: depth is resized to the RGB size.
     # (RGB of any aspect ratio is letterboxed into the model input, never squashed.)
     aspect_tolerance: float = Field(0.01, ge=0, le=0.2)
+    # The short side a dynamic-input model is fed at, pixels (None: the size it was trained at,
+    # ModelInfo.short_side). Model time grows with its square (bench/bench_service.py).
+    input_short_side: int | None = Field(None, ge=64, le=1440)
 
     # --- sensor health ------------------------------------------------------------------
     rgb_dark_level: int = Field(16, ge=0, le=255)  # a pixel whose brightest channel is <= this

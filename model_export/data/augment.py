@@ -20,7 +20,12 @@ class SceneArrays:
 
 @dataclass
 class Augmenter:
-    """Flips, scale jitter, colour jitter on RGB, depth noise and dropout patches.
+    """Camera shapes, flips, scale jitter, colour jitter on RGB, depth noise and dropout patches.
+
+    The camera shape (``reframe``, before the scene is fitted to the model input) is drawn for
+    models of dynamic input size: a crop to another aspect ratio (real RGB-D cameras are 16:9,
+    16:10, nearly square as often as 4:3) and another short side, so that the model sees the
+    shapes and scales it will serve.
 
     The colour jitter includes what differs between real cameras and lights and what the seen
     domain's light barely varies: white balance (a gain per channel) and the response curve
@@ -37,6 +42,32 @@ class Augmenter:
     gamma: tuple[float, float] = (0.75, 1.35)
     depth_noise_m: float = 0.003
     dropout_patches: tuple[int, int] = (0, 6)
+    keep_aspect_prob: float = 0.4
+    aspect_range: tuple[float, float] = (1.0, 16 / 9)  # width / height, drawn log-uniformly
+    keep_short_side_prob: float = 0.5
+    short_side_range: tuple[int, int] = (208, 320)  # serving's default short side is 240
+
+    def reframe(self, s: SceneArrays, short_side: int) -> tuple[SceneArrays, int]:
+        """A random crop of the scene to another aspect ratio, and the short side to fit it
+        to: (scene, short side)."""
+        if self.rng.random() >= self.keep_short_side_prob:
+            short_side = int(self.rng.integers(*self.short_side_range, endpoint=True))
+        if self.rng.random() < self.keep_aspect_prob:
+            return s, short_side
+        h, w = s.rgb.shape[:2]
+        aspect = float(np.exp(self.rng.uniform(*np.log(self.aspect_range))))
+        ch, cw = (min(h, round(w / aspect)), w) if aspect >= w / h else (h, min(w, round(h * aspect)))
+        y, x = int(self.rng.integers(0, h - ch, endpoint=True)), int(self.rng.integers(0, w - cw, endpoint=True))
+        rows, cols = slice(y, y + ch), slice(x, x + cw)
+        return (
+            replace(
+                s,
+                rgb=np.ascontiguousarray(s.rgb[rows, cols]),
+                depth_m=np.ascontiguousarray(s.depth_m[rows, cols]),
+                masks=np.ascontiguousarray(s.masks[:, rows, cols]),
+            ),
+            short_side,
+        )
 
     def __call__(self, scene: SceneArrays) -> SceneArrays:
         scene = self._flip(scene)

@@ -60,8 +60,11 @@ def training_presence(condition: Condition, depth_usable: bool) -> tuple[float, 
 
 
 class BinPickingDataset:
-    """Scenes of ``root/annotations.json`` at the model input size ``(height, width)``,
-    preprocessed with ``preprocessing`` (what export records in the ONNX metadata)."""
+    """Scenes of ``root/annotations.json`` at the model input size ``(height, width)``, or, for
+    a model of dynamic input size, at their own aspect ratio with the short side ``short_side``
+    (``Letterbox.at_short_side``: what the service feeds such a model), preprocessed with
+    ``preprocessing`` (what export records in the ONNX metadata). Samples of one dataset may
+    then differ in size: ``collate`` pads a batch to its largest."""
 
     def __init__(
         self,
@@ -70,6 +73,7 @@ class BinPickingDataset:
         augmenter: Augmenter | None = None,
         limit: int | None = None,
         preprocessing: PreprocessParams | None = None,
+        short_side: int | None = None,
     ) -> None:
         self.root = Path(root)
         ann_path = self.root / "annotations.json"
@@ -83,6 +87,7 @@ class BinPickingDataset:
                 self.annotations[ann["image_id"]].append(ann)
         first = self.images[0] if self.images else {"height": 240, "width": 320}
         self.size = size or (first["height"], first["width"])
+        self.short_side = short_side
         self.augmenter = augmenter
         # None: the defaults, what every model so far was trained (and export records) with.
         self.preprocessing = preprocessing or PreprocessParams()
@@ -118,14 +123,22 @@ class BinPickingDataset:
     def letterbox(self, index: int) -> Letterbox:
         """How scene ``index`` at its stored size maps into the model input, and back."""
         image = self.images[index]
-        return Letterbox.fit(image["width"], image["height"], self.size[1], self.size[0])
+        return self._fit(image["width"], image["height"], self.short_side)
+
+    def _fit(self, width: int, height: int, short_side: int | None) -> Letterbox:
+        if short_side is not None:
+            return Letterbox.at_short_side(width, height, short_side)
+        return Letterbox.fit(width, height, self.size[1], self.size[0])
 
     def __getitem__(self, index: int) -> Sample:
         raw = self.load_raw(index)
         # As the service checks an upload: health on the scene as stored, before resizing.
         p = self.preprocessing
         healthy = check_depth(raw.depth_m, p.depth_range, self.health).ok
-        letterbox = self.letterbox(index)
+        short_side = self.short_side
+        if self.augmenter is not None and short_side is not None:  # another camera's shape
+            raw, short_side = self.augmenter.reframe(raw, short_side)
+        letterbox = self._fit(raw.rgb.shape[1], raw.rgb.shape[0], short_side)
         scene = letterbox_scene(raw, letterbox, p)
         if self.augmenter is not None:
             scene = self.augmenter(scene)

@@ -5,8 +5,8 @@
 """
 
 from model_export.model.builder import build_model
-from model_export.model.config import VARIANTS, ModelConfig
+from model_export.model.config import TRUNKS, VARIANTS, ModelConfig, model_config
 from model_export.model.fusion import FUSIONS
 from model_export.model.mmrnet import MMRNet
 
-__all__ = ["FUSIONS", "VARIANTS", "MMRNet", "ModelConfig", "build_model"]
+__all__ = ["FUSIONS", "TRUNKS", "VARIANTS", "MMRNet", "ModelConfig", "build_model", "model_config"]

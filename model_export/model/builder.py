@@ -19,10 +19,12 @@ from torchvision.ops.feature_pyramid_network import LastLevelMaxPool
 
 from model_export.model.backbone import FEATURE_NAMES, IN_CHANNELS, ResNetTrunk
 from model_export.model.config import ModelConfig
+from model_export.model.efficientnet_lite import LiteTrunk
 from model_export.model.fusion import FUSIONS, Fusion
 from model_export.model.mmrnet import MMRNet
 from model_export.model.norm import group_norm
 from model_export.model.roi_pool import GatherMergedRoIAlign
+from service.contract import Modality
 
 # Fixed presets: torchvision's Mask R-CNN defaults except where a comment says otherwise.
 ASPECT_RATIOS = (0.5, 1.0, 2.0)
@@ -31,10 +33,13 @@ ROI_FG_IOU, ROI_BG_IOU, ROI_POSITIVE_FRACTION, ROI_NMS = 0.5, 0.5, 0.25, 0.5
 BOX_POOL, MASK_POOL, POOL_SAMPLING_RATIO = 7, 14, 2
 
 
-def build_model(config: ModelConfig | None = None) -> MMRNet:
-    """The MMRNet of ``config`` (default: ``ModelConfig()``), freshly initialised."""
+def build_model(config: ModelConfig | None = None, *, imagenet: bool = False) -> MMRNet:
+    """The MMRNet of ``config`` (default: ``ModelConfig()``), freshly initialised.
+
+    ``imagenet``: a pretrained trunk starts from its ImageNet weights (what training starts
+    from; export and recovery overwrite every weight, so they skip the read)."""
     config = config if config is not None else ModelConfig()
-    backbones = build_backbones(config)
+    backbones = build_backbones(config, imagenet)
     trunk_channels = next(iter(backbones.values())).out_channels
     fusion = build_fusion(config, trunk_channels)
     return MMRNet(
@@ -47,11 +52,24 @@ def build_model(config: ModelConfig | None = None) -> MMRNet:
     )
 
 
-def build_backbones(config: ModelConfig) -> nn.ModuleDict:
-    """One ResNet trunk per modality of the variant, keyed by modality, in contract order."""
-    return nn.ModuleDict(
-        {str(m): ResNetTrunk(IN_CHANNELS[m], config.backbone_depth) for m in config.modalities}
+def build_backbones(config: ModelConfig, imagenet: bool = False) -> nn.ModuleDict:
+    """One trunk per modality of the variant, keyed by modality, in contract order."""
+    return nn.ModuleDict({str(m): build_trunk(config, m, imagenet) for m in config.modalities})
+
+
+def build_trunk(config: ModelConfig, modality: Modality, imagenet: bool = False) -> nn.Module:
+    """The config's trunk for ``modality``'s channels; ImageNet weights if ``imagenet`` and the
+    trunk has them (depth: the same weights adapted to one channel)."""
+    if config.trunk == "resnet":
+        return ResNetTrunk(IN_CHANNELS[modality], config.backbone_depth)
+    trunk = LiteTrunk(
+        config.trunk.removeprefix("efficientnet_"),
+        IN_CHANNELS[modality],
+        freeze_blocks=config.frozen_trunk_blocks,
     )
+    if imagenet:
+        trunk.load_imagenet()
+    return trunk
 
 
 def build_fusion(config: ModelConfig, trunk_channels: list[int]) -> Fusion:
@@ -63,9 +81,8 @@ def build_fusion(config: ModelConfig, trunk_channels: list[int]) -> Fusion:
 
 def build_fpn(config: ModelConfig, in_channels: list[int]) -> FeaturePyramidNetwork:
     """One FPN over the fused scales, plus a max-pooled stride-32 level for the RPN."""
-    return FeaturePyramidNetwork(
-        in_channels, config.fpn_channels, LastLevelMaxPool(), norm_layer=group_norm
-    )
+    norm = group_norm if config.fpn_norm == "group" else None
+    return FeaturePyramidNetwork(in_channels, config.fpn_channels, LastLevelMaxPool(), norm)
 
 
 def build_rpn(config: ModelConfig) -> RegionProposalNetwork:

@@ -15,13 +15,27 @@ from service.contract import MODALITIES, Modality
 # gated: the paper's multi-scale soft-gate (MSG) fusion. Each names a fusion factory in
 # ``fusion.FUSIONS``.
 VARIANTS = ("rgb", "depth", "concat", "gated")
+# resnet: ResNet-``backbone_depth`` with GroupNorm from random weights (models up to 0.4.2).
+# efficientnet_lite0..2: EfficientNet-Lite from ImageNet weights, BatchNorm frozen (the paper's
+# starting point).
+TRUNKS = ("resnet", "efficientnet_lite0", "efficientnet_lite1", "efficientnet_lite2")
+FPN_NORMS = ("group", "none")
 
 
 @dataclass
 class ModelConfig:
     variant: str = "gated"
-    backbone_depth: int = 18  # ResNet-18, truncated after layer3 (strides 4, 8, 16)
+    # The defaults of trunk and fpn_norm are what configs written before they existed meant.
+    trunk: str = "resnet"
+    backbone_depth: int = 18  # trunk "resnet": ResNet-18, truncated after layer3 (strides 4, 8, 16)
+    frozen_trunk_blocks: int = (
+        1  # EfficientNet-Lite: the stem and these first blocks stay ImageNet's
+    )
     fpn_channels: int = 64
+    fpn_norm: str = "group"
+    # True: exported with dynamic height and width, fed uploads at their own aspect ratio with
+    # the short side min(input_height, input_width) (service.perception.letterbox).
+    dynamic_input: bool = False
     box_head_dim: int = 256
     mask_head_layers: int = 2
     num_classes: int = 2  # object vs background (class-agnostic)
@@ -41,6 +55,10 @@ class ModelConfig:
     def __post_init__(self) -> None:
         if self.variant not in VARIANTS:
             raise ValueError(f"unknown variant {self.variant!r}; choose one of {VARIANTS}")
+        if self.trunk not in TRUNKS:
+            raise ValueError(f"unknown trunk {self.trunk!r}; choose one of {TRUNKS}")
+        if self.fpn_norm not in FPN_NORMS:
+            raise ValueError(f"unknown fpn_norm {self.fpn_norm!r}; choose one of {FPN_NORMS}")
         # A checkpoint's JSON round trip gives a list; the anchor generator wants a tuple.
         self.anchor_sizes = tuple(self.anchor_sizes)
 
@@ -49,5 +67,33 @@ class ModelConfig:
         """The backbones this variant has: its one modality, or both for a fused variant."""
         return (Modality(self.variant),) if self.variant in MODALITIES else MODALITIES
 
+    @property
+    def pretrained(self) -> bool:
+        """Whether the trunks start from ImageNet weights (and have frozen BatchNorm)."""
+        return self.trunk != "resnet"
+
+    @property
+    def trunk_label(self) -> str:
+        """The trunk as the model card names it."""
+        if self.trunk == "resnet":
+            return f"ResNet-{self.backbone_depth} to layer3 (GroupNorm, random init)"
+        lite = self.trunk.removeprefix("efficientnet_lite")
+        return f"EfficientNet-Lite{lite} to stride 16 (ImageNet init, frozen BatchNorm)"
+
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
+
+
+def model_config(variant: str, trunk: str, size: tuple[int, int]) -> ModelConfig:
+    """The preset of a fresh model: a pretrained trunk comes with no norm in the FPN (frozen
+    BatchNorm trunks need none, and GroupNorm is what INT8 trips over) and a dynamic input
+    size; the ResNet trunk is the GroupNorm model of 0.4.2, at a fixed size."""
+    pretrained = trunk != "resnet"
+    return ModelConfig(
+        variant=variant,
+        trunk=trunk,
+        fpn_norm="none" if pretrained else "group",
+        dynamic_input=pretrained,
+        input_height=size[0],
+        input_width=size[1],
+    )

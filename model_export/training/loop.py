@@ -12,7 +12,7 @@ from __future__ import annotations
 import json
 import random
 import time
-from dataclasses import asdict
+from dataclasses import asdict, replace
 from pathlib import Path
 from typing import Any
 
@@ -25,7 +25,7 @@ from model_export.conditions import by_condition
 from model_export.data.augment import Augmenter
 from model_export.data.dataset import BinPickingDataset, Sample, training_presence
 from model_export.evaluation import evaluate_ap
-from model_export.model import ModelConfig, build_model
+from model_export.model import ModelConfig, build_model, model_config
 from model_export.predict import TorchPredictor
 from model_export.training import distributed
 from model_export.training.schedule import TrainSettings, cosine_lr
@@ -33,9 +33,28 @@ from model_export.weights import load_init_weights
 from service.contract import CONDITIONS, Condition
 
 
+def pad_to(a: np.ndarray, height: int, width: int) -> np.ndarray:
+    """``a`` [..., h, w] zero-padded at the bottom and right to [..., height, width]."""
+    pad = [(0, 0)] * (a.ndim - 2) + [(0, height - a.shape[-2]), (0, width - a.shape[-1])]
+    return np.pad(a, pad) if any(p for _, p in pad) else a
+
+
 def collate(
     samples: list[Sample],
 ) -> tuple[torch.Tensor, torch.Tensor, list[dict[str, torch.Tensor]]]:
+    """A batch of samples, padded to the largest (zeros: normalised RGB's mean, no depth, no
+    mask), as torchvision batches images of several sizes; boxes keep their coordinates."""
+    height = max(s.rgb.shape[-2] for s in samples)
+    width = max(s.rgb.shape[-1] for s in samples)
+    samples = [
+        replace(
+            s,
+            rgb=pad_to(s.rgb, height, width),
+            depth=pad_to(s.depth, height, width),
+            masks=pad_to(s.masks, height, width),
+        )
+        for s in samples
+    ]
     rgb = torch.from_numpy(np.stack([s.rgb for s in samples]))
     depth = torch.from_numpy(np.stack([s.depth for s in samples]))
     targets = [
@@ -60,8 +79,15 @@ def batch_presence(condition: Condition, depth_usable: torch.Tensor) -> torch.Te
 class AugmentedView(torch.utils.data.Dataset):
     """A dataset whose augmentation RNG is seeded per (epoch-free) item draw and worker."""
 
-    def __init__(self, root: Path, size: tuple[int, int], seed: int, limit: int | None) -> None:
-        self.base = BinPickingDataset(root, size, limit=limit)
+    def __init__(
+        self,
+        root: Path,
+        size: tuple[int, int],
+        seed: int,
+        limit: int | None,
+        short_side: int | None = None,
+    ) -> None:
+        self.base = BinPickingDataset(root, size, limit=limit, short_side=short_side)
         self.seed = seed
         self.draws = 0
 
@@ -86,14 +112,25 @@ class Trainer:
         random.seed(settings.seed + self.rank)
         np.random.seed(settings.seed + self.rank)
         torch.manual_seed(settings.seed)
-        self.config = ModelConfig(
-            variant=settings.variant, input_height=settings.size[0], input_width=settings.size[1]
-        )
-        self.model = build_model(self.config).to(self.device)
         # Earlier segments of this model's schedule (across runs and machines), then this one.
         self.prior_segments: list[dict[str, Any]] = []
         if settings.init_from is not None:
-            self._init_weights(settings.init_from)
+            state_dict, config, metadata = load_init_weights(settings.init_from)
+            # The warm start's architecture, at this run's input size.
+            self.config = ModelConfig(
+                **{**config, "input_height": settings.size[0], "input_width": settings.size[1]}
+            )
+            self.model = build_model(self.config).to(self.device)
+            self.model.load_state_dict(state_dict)
+            self.prior_segments = list(metadata.get("segments", []))
+            print(
+                f"initialised from {settings.init_from} "
+                f"({len(self.prior_segments)} earlier segments)",
+                flush=True,
+            )
+        else:
+            self.config = model_config(settings.variant, settings.trunk, settings.size)
+            self.model = build_model(self.config, imagenet=True).to(self.device)
         # Weight EMA: what validation reports and export ships (detectors trained from
         # scratch gain from it; the log keeps the raw weights' AP beside it).
         self.ema = torch.optim.swa_utils.AveragedModel(
@@ -102,7 +139,9 @@ class Trainer:
             use_buffers=True,
         )
         self.optimizer = torch.optim.AdamW(
-            self.model.parameters(), lr=settings.schedule.lr, weight_decay=1e-4
+            [p for p in self.model.parameters() if p.requires_grad],
+            lr=settings.schedule.lr,
+            weight_decay=1e-4,
         )
         self.step = 0
         self.elapsed_s = 0.0
@@ -152,7 +191,8 @@ class Trainer:
         from tqdm import tqdm
 
         s, sch = self.s, self.s.schedule
-        data = AugmentedView(s.data, s.size, s.seed + self.step, s.limit)
+        short_side = min(s.size) if self.config.dynamic_input else None
+        data = AugmentedView(s.data, s.size, s.seed + self.step, s.limit, short_side)
         sampler = (
             DistributedSampler(data, seed=s.seed + self.step)
             if self.world.distributed
@@ -167,7 +207,11 @@ class Trainer:
             persistent_workers=sch.loader_workers > 0,
             drop_last=True,
         )
-        val = BinPickingDataset(s.val, s.size, limit=sch.val_scenes) if s.val else None
+        val = (
+            BinPickingDataset(s.val, s.size, limit=sch.val_scenes, short_side=short_side)
+            if s.val
+            else None
+        )
         self._write_run_info(len(data))
         bar = tqdm(
             total=sch.steps, initial=self.step, desc=f"train {s.variant}", disable=self.rank != 0
@@ -326,13 +370,6 @@ class Trainer:
             "world_size": self.world.size,
         }
         return [*self.prior_segments, current]
-
-    def _init_weights(self, path: Path) -> None:
-        """Warm-start from a checkpoint, a committed weights file or an exported ONNX."""
-        state_dict, _, metadata = load_init_weights(path)
-        self.model.load_state_dict(state_dict)
-        self.prior_segments = list(metadata.get("segments", []))
-        print(f"initialised from {path} ({len(self.prior_segments)} earlier segments)", flush=True)
 
     def _load(self, path: Path) -> None:
         state = torch.load(path, map_location=self.device, weights_only=False)

@@ -38,6 +38,7 @@ PROFILES = {
 CONDITION_PROBS = (1 / 3, 1 / 3, 1 / 3)
 SIZE = (240, 320)
 EMA_DECAY = 0.999
+TRUNK = "efficientnet_lite0"  # a fresh model's trunk (model.config.TRUNKS)
 
 
 @dataclass
@@ -59,6 +60,7 @@ class TrainSettings:
     command: str
     init_from: Path | None = None
     ema_decay: float = EMA_DECAY
+    trunk: str = TRUNK
 
     def record(self) -> dict[str, Any]:
         """Flat, JSON-ready settings (schedule fields at top level) for run.json and checkpoints."""
@@ -89,6 +91,7 @@ def train_settings(
     time_budget_s: float | None = None,
     init_from: Path | None = None,
     ema_decay: float = EMA_DECAY,
+    trunk: str = TRUNK,
 ) -> TrainSettings:
     """Settings on ``profile``'s schedule, its steps, batch size and peak rate overridden where
     given (warm-up then at most a tenth of the steps). ``command``: the ``mmrnet train``
@@ -120,6 +123,7 @@ def train_settings(
         command=command,
         init_from=init_from,
         ema_decay=ema_decay,
+        trunk=trunk,
     )
 
 

@@ -3,8 +3,10 @@
 A request's RGB and depth each go through this chain in their own thread, side by side:
 OpenCV's decoders, resizes and the depth inpainting release the GIL, so the two chains overlap
 on two cores. Preprocessing happens at the model's input size (depth inpainting is ~4x cheaper
-at 240x320 than at 480x640): the upload is letterboxed into it (``Letterbox``: uniform scale,
-padding where its aspect ratio differs), with the model's own preprocessing parameters
+at 240x320 than at 480x640): a dynamic-input model gets the upload at its own aspect ratio, its
+short side at ``MMRNET_INPUT_SHORT_SIDE`` (default the model's), padded to the network's stride;
+a fixed-input model gets it letterboxed (``ModelInfo.letterbox``: uniform scale, padding where
+its aspect ratio differs). Either way with the model's own preprocessing parameters
 (``ModelInfo.preprocessing``, from its ONNX metadata), exactly as training letterboxes and
 preprocesses a stored scene (``model_export.data.dataset``).
 """
@@ -103,7 +105,7 @@ def rgb_input(
     with t("health"):
         health = check_rgb(rgb, health_thresholds(settings, p))
     with t("preprocess"):
-        letterbox = Letterbox.fit(*frame, model.input_width, model.input_height)
+        letterbox = model.letterbox(*frame, settings.input_short_side)
         small = letterbox.apply(rgb, p.letterbox_rgb_pad)
         model_input = normalize_rgb(small, p.rgb_mean, p.rgb_std) if health.ok else None
     # At the model size, unpadded: what the model sees. ~1 ms (240x320, one thread), in the
@@ -143,7 +145,7 @@ def depth_input(
         health = check_depth(depth, p.depth_range, health_thresholds(settings, p))
     with t("preprocess"):
         size = (depth.shape[1], depth.shape[0])
-        letterbox = Letterbox.fit(*size, model.input_width, model.input_height)
+        letterbox = model.letterbox(*size, settings.input_short_side)
         small = letterbox.apply(depth, DEPTH_PAD_M, nearest=True)
         model_input = None
         if health.ok:

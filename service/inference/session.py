@@ -23,6 +23,7 @@ from service.contract import (
     output_name,
     output_names,
 )
+from service.perception.letterbox import Letterbox
 from service.perception.preprocess import METADATA_KEY, PreprocessParams
 
 log = logging.getLogger("mmrnet.inference")
@@ -51,6 +52,24 @@ class ModelInfo:
     preprocessing: PreprocessParams = field(default_factory=PreprocessParams)
     # "int8" for a model `mmrnet quantize` wrote (metadata ``quantization``), else "float32".
     precision: str = "float32"
+    # A graph of dynamic height and width (metadata ``input_stride``): fed the upload at its own
+    # aspect ratio, padded to a multiple of this. None: a fixed input_height x input_width.
+    input_stride: int | None = None
+
+    @property
+    def short_side(self) -> int:
+        """The short side the model was trained at: a dynamic-input model's default."""
+        return min(self.input_height, self.input_width)
+
+    def letterbox(self, width: int, height: int, short_side: int | None = None) -> Letterbox:
+        """How a ``width`` x ``height`` upload maps into this model's input: at its own aspect
+        ratio with ``short_side`` (default ``self.short_side``) for a dynamic-input model, else
+        letterboxed into the fixed input."""
+        if self.input_stride is None:
+            return Letterbox.fit(width, height, self.input_width, self.input_height)
+        return Letterbox.at_short_side(
+            width, height, short_side or self.short_side, self.input_stride
+        )
 
 
 @dataclass(frozen=True)
@@ -149,6 +168,7 @@ class OnnxModel:
             input_height=_int("input_height", rgb_shape[2]),
             input_width=_int("input_width", rgb_shape[3]),
             mask_size=_int("mask_size", 28),
+            input_stride=_int("input_stride", None) if "input_stride" in meta else None,
             score_threshold=float(meta.get("score_threshold", 0.5)),
             inputs=inputs,
             outputs=outputs,
@@ -161,8 +181,14 @@ class OnnxModel:
         """rgb float32 [3, H, W] and depth float32 [H, W] at the model size; None = absent.
 
         ``presence`` is (rgb, depth), as ``Condition.presence``. Returns every pass the graph
-        has, keyed by ``Condition``, in model-input pixels."""
-        h, w = self.info.input_height, self.info.input_width
+        has, keyed by ``Condition``, in model-input pixels. An absent modality is fed zeros of
+        the present one's size (a dynamic-input model takes any size ``letterbox`` gives)."""
+        if rgb is not None:
+            h, w = rgb.shape[1:]
+        elif depth is not None:
+            h, w = depth.shape
+        else:
+            h, w = self.info.input_height, self.info.input_width
         feeds = {
             RGB_INPUT: (rgb if rgb is not None else np.zeros((3, h, w), np.float32))[None],
             DEPTH_INPUT: (depth if depth is not None else np.zeros((h, w), np.float32))[None, None],

@@ -17,6 +17,14 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
+# What a model of dynamic input size is fed: the upload at its own aspect ratio, its short
+# side at the model's, padded to a multiple of this (the trunks' stride is 16; their
+# TensorFlow-style "same" padding needs even sizes down to it).
+INPUT_STRIDE = 16
+# A long side past this many short sides is letterboxed (an extreme strip would otherwise make
+# an input of millions of pixels).
+MAX_ASPECT = 2.5
+
 # Depth padding, in metres: invalid, so preprocess_depth inpaints it as it does the
 # augmentation's NaN borders (and does not count it against the sensor, see ``region``).
 DEPTH_PAD_M = float("nan")
@@ -55,6 +63,18 @@ class Letterbox:
             width, height, input_width, input_height, cw, ch,
             (input_width - cw) // 2, (input_height - ch) // 2,
         )  # fmt: skip
+
+    @classmethod
+    def at_short_side(
+        cls, width: int, height: int, short_side: int, stride: int = INPUT_STRIDE
+    ) -> Letterbox:
+        """The image at its own aspect ratio, its short side ``short_side`` (its long side at
+        most ``MAX_ASPECT`` times that), centred in an input padded up to a multiple of
+        ``stride``: what a model of dynamic input size is fed."""
+        scale = min(short_side / min(width, height), MAX_ASPECT * short_side / max(width, height))
+        cw, ch = max(1, round(width * scale)), max(1, round(height * scale))
+        iw, ih = -(-cw // stride) * stride, -(-ch // stride) * stride
+        return cls(width, height, iw, ih, cw, ch, (iw - cw) // 2, (ih - ch) // 2)
 
     @property
     def padded(self) -> bool:
