@@ -1,10 +1,18 @@
-"""Mask pasting and COCO RLE round trips."""
+"""Mask pasting (in full and on the 3D stage's grid) and COCO RLE round trips."""
 
 from __future__ import annotations
 
+import cv2
 import numpy as np
+import pytest
 
-from service.perception.masks import decode_rle, encode_rle, paste_masks
+from service.perception.masks import (
+    decode_rle,
+    encode_rle,
+    paste_mask,
+    paste_masks,
+    paste_window,
+)
 
 
 def test_rle_round_trip_keeps_every_pixel() -> None:
@@ -38,3 +46,27 @@ def test_left_half_mask_pastes_to_left_half_and_clips_to_image() -> None:
     out = paste_masks(boxes, masks, 60, 80)
     assert out[0, 10, 5] and not out[0, 10, 35]
     assert out[1].any() and out.shape == (2, 60, 80)
+
+
+@pytest.mark.parametrize("step", [2, 3, 4])
+def test_a_paste_at_a_step_samples_exactly_where_the_full_paste_does(step: int) -> None:
+    rng = np.random.default_rng(step)
+    scale = (2.0, 2.0)
+    for _ in range(50):
+        prob = cv2.GaussianBlur(rng.random((28, 28)).astype(np.float32), (5, 5), 0)
+        x0, y0 = rng.uniform(0, 100, 2)
+        box = np.array([x0, y0, x0 + rng.uniform(30, 140), y0 + rng.uniform(30, 140)])
+        window = paste_window(box, 480, 640, scale)
+        full = paste_mask(box, prob, window, scale=scale)
+        np.testing.assert_array_equal(
+            paste_mask(box, prob, window, scale=scale, step=step), full[::step, ::step]
+        )
+
+
+def test_an_empty_window_pastes_to_an_empty_mask_at_any_step() -> None:
+    box = np.array([50.0, 10.0, 60.0, 20.0])
+    window = paste_window(box, 30, 40)  # the box lies right of the image
+    assert window[2] == window[0] == 40
+    for step, rows in ((1, 10), (3, 4)):
+        mask = paste_mask(box, np.ones((28, 28), np.float32), window, step=step)
+        assert mask.shape == (rows, 0)

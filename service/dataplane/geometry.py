@@ -14,7 +14,6 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 
-import cv2
 import numpy as np
 
 from service.dataplane.errors import CalibrationError
@@ -34,7 +33,7 @@ from service.perception.geometry import (
     objects_geometry,
 )
 from service.perception.letterbox import Letterbox
-from service.perception.masks import paste_window
+from service.perception.masks import paste_mask, paste_window
 from service.perception.preprocess import DepthRange
 from service.settings import Settings
 
@@ -117,39 +116,6 @@ def geometry_params(
     )
 
 
-def _paste_sampled(
-    box: np.ndarray,
-    prob: np.ndarray,
-    window: tuple[int, int, int, int],
-    scale: tuple[float, float],
-    step: int,
-) -> np.ndarray:
-    """``paste_mask(box, prob, window, scale=scale)[::step, ::step]``, computed at the step:
-    the same affine map (box-frame grid to window pixel centres, as RoIAlign samples) divided
-    by ``step``, so each output pixel samples where the full paste would (step**2 less work)."""
-    ix0, iy0, ix1, iy1 = window
-    sy, sx = scale
-    x0, y0, x1, y1 = box[0] * sx, box[1] * sy, box[2] * sx, box[3] * sy
-    bw, bh = max(x1 - x0, 1e-3), max(y1 - y0, 1e-3)
-    m = prob.shape[0]
-    affine = (
-        np.array(
-            [
-                [bw / m, 0, x0 - ix0 + bw / (2 * m) - 0.5],
-                [0, bh / m, y0 - iy0 + bh / (2 * m) - 0.5],
-            ],
-            dtype=np.float64,
-        )
-        / step
-    )
-    size = (-(-(ix1 - ix0) // step), -(-(iy1 - iy0) // step))
-    warped = cv2.warpAffine(
-        prob.astype(np.float32, copy=False), affine, size, flags=cv2.INTER_LINEAR,
-        borderMode=cv2.BORDER_CONSTANT, borderValue=0.0,
-    )  # fmt: skip
-    return warped > 0.5
-
-
 def mask_crops(
     pass_output: PassOutput, index: np.ndarray, letterbox: Letterbox, params: GeometryParams
 ) -> list[Crop]:
@@ -164,10 +130,7 @@ def mask_crops(
         window = paste_window(box, height, width, scale)
         ix0, iy0, ix1, iy1 = window
         step = grid_step(iy1 - iy0, ix1 - ix0, params)
-        if ix1 <= ix0 or iy1 <= iy0:
-            crops.append((np.zeros((0, 0), bool), ix0, iy0, (0, 0), step))
-            continue
-        mask = _paste_sampled(box, prob, window, scale, step)
+        mask = paste_mask(box, prob, window, scale=scale, step=step)
         crops.append((mask, ix0, iy0, (iy1 - iy0, ix1 - ix0), step))
     return crops
 

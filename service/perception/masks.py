@@ -28,27 +28,35 @@ def paste_mask(
     window: tuple[int, int, int, int],
     threshold: float = 0.5,
     scale: tuple[float, float] = (1.0, 1.0),
+    step: int = 1,
 ) -> np.ndarray:
-    """One [M, M] box-frame mask probability -> bool mask over ``window`` (``paste_window``)."""
+    """One [M, M] box-frame mask probability -> bool mask over ``window`` (``paste_window``),
+    every ``step``-th pixel of it: the full paste's ``[::step, ::step]``, computed at the step
+    (the affine map divided by ``step``: each output pixel samples where the full paste would,
+    for step**2 less work; the 3D stage measures large masks on such a grid)."""
     ix0, iy0, ix1, iy1 = window
+    size = (-(-(ix1 - ix0) // step), -(-(iy1 - iy0) // step))  # (w, h), rounded up
     if ix1 <= ix0 or iy1 <= iy0:
-        return np.zeros((iy1 - iy0, ix1 - ix0), dtype=bool)  # paste_window: never negative
+        return np.zeros(size[::-1], dtype=bool)  # paste_window: never negative
     sy, sx = scale
     x0, y0, x1, y1 = box[0] * sx, box[1] * sy, box[2] * sx, box[3] * sy
     bw, bh = max(x1 - x0, 1e-3), max(y1 - y0, 1e-3)
     m = prob.shape[0]
     # Affine map from the box-frame grid to image pixels (pixel centres), as RoIAlign samples.
-    affine = np.array(
-        [
-            [bw / m, 0, x0 - ix0 + bw / (2 * m) - 0.5],
-            [0, bh / m, y0 - iy0 + bh / (2 * m) - 0.5],
-        ],
-        dtype=np.float32,
+    affine = (
+        np.array(
+            [
+                [bw / m, 0, x0 - ix0 + bw / (2 * m) - 0.5],
+                [0, bh / m, y0 - iy0 + bh / (2 * m) - 0.5],
+            ],
+            dtype=np.float64,
+        )
+        / step
     )
     warped = cv2.warpAffine(
         prob.astype(np.float32, copy=False),
         affine,
-        (ix1 - ix0, iy1 - iy0),
+        size,
         flags=cv2.INTER_LINEAR,
         borderMode=cv2.BORDER_CONSTANT,
         borderValue=0.0,
