@@ -1,11 +1,14 @@
-"""Tests of ``mmrnet sim``: contract layout, masks, depth sensor, determinism, resume, pools."""
+"""Tests of ``mmrnet sim``: contract layout, masks, depth sensor, determinism, resume, pools,
+cells."""
 
 from __future__ import annotations
 
+import colorsys
 import hashlib
 import json
 import subprocess
 import sys
+from dataclasses import replace
 from pathlib import Path
 
 import cv2
@@ -17,7 +20,9 @@ pytest.importorskip("pybullet")
 from pycocotools.coco import COCO
 
 from model_export.sim import MATERIALS, POOLS, pool_for_split
+from model_export.sim.cell import CATALOGUE_SIZE, JITTER, PRODUCTS_PER_SCENE, draw_cell
 from model_export.sim.domain import KIND_OBJECT_ID, SEEN, SHIFTED
+from model_export.sim.plan import CONTAINER_YAW_RAD, TEXTURE_BANK
 from model_export.sim.pools import object_ids_for_split, parse_size
 from model_export.sim.sensor import ObjectLayer, linearize_depth, sensor_depth
 from model_export.sim.writer import PARTS_DIR, SimError, generate
@@ -251,7 +256,8 @@ def test_help_lists_every_option_without_importing_pybullet() -> None:
         "assert 'pybullet' not in sys.modules\n"
     )
     res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
-    for opt in ("--out", "--split", "--scenes", "--seed", "--size", "--workers", "--preview"):
+    for opt in ("--out", "--split", "--scenes", "--seed", "--size", "--workers", "--preview",
+                "--cell"):  # fmt: skip
         assert opt in res.stdout
 
 
@@ -312,3 +318,157 @@ def test_no_scratch_left_behind(tmp_path: Path, monkeypatch: pytest.MonkeyPatch)
     monkeypatch.setattr(tempfile, "tempdir", str(scratch_root))  # forked workers inherit it
     generate(tmp_path / "out", "train", 2, SEED, height=H, width=W, workers=2, progress=False)
     assert list(scratch_root.iterdir()) == []
+
+
+# -- cells ---------------------------------------------------------------------------------------
+
+CELL = 3
+
+
+def _content_digest(root: Path) -> str:
+    """annotations.json and the decoded pixels: what a scene is, whatever the PNG encoder."""
+    h = hashlib.sha256((root / "annotations.json").read_bytes())
+    for p in sorted((root / "rgb").glob("*.png")) + sorted((root / "depth").glob("*.png")):
+        h.update(cv2.imread(str(p), cv2.IMREAD_UNCHANGED).tobytes())
+    return h.hexdigest()
+
+
+# Generated before cells existed (generator v3, pybullet 3.2.7): adding them changed no split.
+SPLIT_DIGESTS = {
+    "train": "70460d9e8c0e1f8aba7702740de376983cbc5658184a4b72d295dc90f0b944e8",
+    "test-novel": "fb51cd157db34c28b25ce0aebcb1e219e751e433fe19e10d89830e3bc49d4409",
+}
+
+
+@pytest.mark.parametrize("split", sorted(SPLIT_DIGESTS))
+def test_split_scenes_unchanged(split: str, tmp_path: Path) -> None:
+    generate(tmp_path, split, 2, 5, height=48, width=64, workers=1, progress=False)
+    assert _content_digest(tmp_path) == SPLIT_DIGESTS[split], (
+        f"{split} scenes changed: if on purpose, bump writer.FORMAT_VERSION and these digests"
+    )
+
+
+def _in(value: float, bounds: tuple[float, float]) -> bool:
+    return bounds[0] - 1e-9 <= value <= bounds[1] + 1e-9
+
+
+def test_a_cell_is_fixed_by_its_id_and_its_scenes_vary() -> None:
+    cell = draw_cell(SEED, "test-novel", CELL)
+    assert draw_cell(SEED, "test-novel", CELL) == cell  # the same in every run
+    plans = [cell.scene(i)[1] for i in range(8)]
+    for plan in plans:
+        assert replace(plan.world, yaw_rad=cell.world.yaw_rad) == cell.world  # the same tote
+        assert abs(plan.world.yaw_rad - cell.world.yaw_rad) <= JITTER["container_yaw_rad"]
+        assert plan.light == cell.light
+        assert plan.exposure_gain == (cell.exposure_gain, cell.exposure_gain)
+        cam, mount = plan.camera, cell.mount
+        for field in ("distance_m", "tilt_deg", "roll_deg", "yaw_deg", "fov_deg"):
+            assert abs(getattr(cam, field) - getattr(mount, field)) <= JITTER[field]
+        for drop in plan.drops:  # only the cell's own products, each as catalogued
+            assert drop.item is not None and drop.design is cell.catalogue[drop.item]
+        assert len({d.item for d in plan.drops}) <= PRODUCTS_PER_SCENE[1]
+    # Which products, how many, where and how they fall, the exact camera: per scene.
+    assert len({tuple(d.item for d in p.drops) for p in plans}) == len(plans)
+    assert len({(p.camera.distance_m, p.camera.yaw_deg) for p in plans}) == len(plans)
+    assert len({d.item for p in plans for d in p.drops}) > PRODUCTS_PER_SCENE[1]
+    assert cell.scene(5)[1] == plans[5]
+    # Another id is another cell: mount, tote, light and catalogue all differ.
+    other = draw_cell(SEED, "test-novel", CELL + 1)
+    assert other.mount != cell.mount and other.light != cell.light
+    assert other.world != cell.world and other.catalogue != cell.catalogue
+    assert draw_cell(SEED + 1, "test-novel", CELL).mount != cell.mount
+    # The same id in the other shifted split: the same cell holding the other pool's meshes.
+    val = draw_cell(SEED, "val-novel", CELL)
+    assert (val.mount, val.world, val.light) == (cell.mount, cell.world, cell.light)
+    meshes = [d["object_id"] for d in val.catalogue if d["kind"] == "mesh"]
+    assert set(meshes) <= set(pool_for_split("val-novel"))
+
+
+def test_cells_lie_in_the_shifted_domain() -> None:
+    d = SHIFTED
+    for cell_id in range(20):
+        cell = draw_cell(SEED, "test-novel", cell_id)
+        w = cell.world
+        assert w.container in d.containers and w.inner_half_m is not None
+        assert all(_in(v, d.container_half_m) for v in w.inner_half_m)
+        assert _in(w.wall_height_m, d.wall_height_m[w.container])
+        hue, sat, _ = colorsys.rgb_to_hsv(*w.tint_rgb)
+        assert sat < 0.02 or _in(hue, d.container_hue)  # a grey tote has no hue to check
+        for texture in (w.floor_texture, w.container_texture):
+            assert texture is None or texture >= TEXTURE_BANK  # the shifted half of the bank
+        light = cell.light
+        assert _in(np.degrees(np.arcsin(light["lightDirection"][2])), d.light_elevation_deg)
+        assert _in(light["lightAmbientCoeff"], d.light_ambient)
+        lowered = min(light["lightColor"])
+        assert _in(lowered, (0.9 - d.light_colour_drop[1], 1.0 - d.light_colour_drop[0]))
+        assert _in(cell.exposure_gain, d.exposure_gain)
+        assert CATALOGUE_SIZE[0] <= len(cell.catalogue) <= CATALOGUE_SIZE[1]
+        allowed = object_ids_for_split("test-novel")
+        assert all(p["object_id"] in allowed for p in cell.catalogue)
+        for i in range(3):  # the jittered scenes stay inside too
+            plan = cell.scene(i)[1]
+            cam = plan.camera
+            assert _in(cam.distance_m, d.camera_distance_m) and _in(cam.fov_deg, d.fov_deg)
+            assert _in(cam.tilt_deg, d.camera_tilt_deg)
+            assert _in(abs(cam.roll_deg), d.camera_roll_deg)
+            assert abs(plan.world.yaw_rad) <= CONTAINER_YAW_RAD
+            assert d.objects_per_scene[0] <= len(plan.drops) <= d.objects_per_scene[1]
+
+
+def test_a_cell_needs_a_shifted_split_and_an_id_of_zero_or_more(tmp_path: Path) -> None:
+    with pytest.raises(SimError, match=r"shifted domain.*val-novel or test-novel"):
+        generate(tmp_path, "train", 1, SEED, height=H, width=W, progress=False, cell=0)
+    with pytest.raises(SimError, match="--cell must be 0 or more"):
+        generate(tmp_path, "test-novel", 1, SEED, height=H, width=W, progress=False, cell=-1)
+
+
+@pytest.fixture(scope="module")
+def cell_dataset(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """Three scenes of cell CELL of test-novel."""
+    out = tmp_path_factory.mktemp("sim_cell")
+    generate(out, "test-novel", 3, SEED, height=H, width=W, workers=1, progress=False, cell=CELL)
+    return out
+
+
+def test_cell_dataset_records_its_cell(cell_dataset: Path, tmp_path: Path) -> None:
+    coco = COCO(str(cell_dataset / "annotations.json"))
+    cell = draw_cell(SEED, "test-novel", CELL)
+    info = coco.dataset["info"]
+    assert info["cell"] == json.loads(json.dumps(cell.record()))
+    assert info["cell"]["id"] == CELL and info["split"] == "test-novel"
+    anns = coco.dataset["annotations"]
+    assert anns and all(0 <= a["catalogue_item"] < len(cell.catalogue) for a in anns)
+    for a in anns:
+        product = cell.catalogue[a["catalogue_item"]]
+        assert (a["object_id"], a["kind"], a["material"]) == (
+            product["object_id"], product["kind"], product["material"]
+        )  # fmt: skip
+    rgbs = {(cell_dataset / img["file_name"]).read_bytes() for img in coco.dataset["images"]}
+    assert len(rgbs) == 3
+    # Another run, with two workers: the same files.
+    generate(tmp_path, "test-novel", 3, SEED, height=H, width=W, workers=2, progress=False,
+             cell=CELL)  # fmt: skip
+    assert _digest(tmp_path) == _digest(cell_dataset)
+
+
+def test_resume_refuses_another_cell(cell_dataset: Path, tmp_path: Path) -> None:
+    args = {"height": H, "width": W, "progress": False}
+    with pytest.raises(SimError, match=f"cell: {CELL} -> {CELL + 1}"):
+        generate(cell_dataset, "test-novel", 3, SEED, cell=CELL + 1, **args)
+    with pytest.raises(SimError, match=f"cell: {CELL} -> None"):
+        generate(cell_dataset, "test-novel", 3, SEED, **args)
+    generate(tmp_path, "test-novel", 3, SEED, limit=0, **args)  # a split's folder, no scene yet
+    with pytest.raises(SimError, match="cell: None -> 0"):
+        generate(tmp_path, "test-novel", 3, SEED, cell=0, **args)
+
+
+def test_sim_cli_cell(tmp_path: Path) -> None:
+    cmd = [sys.executable, "-m", "service.cli", "sim", "--out", str(tmp_path), "--scenes", "1",
+           "--seed", "0", "--size", "48x64", "--cell", "2", "--no-progress"]  # fmt: skip
+    res = subprocess.run([*cmd, "--split", "val"], capture_output=True, text=True, check=False)
+    assert res.returncode == 2 and "val-novel or test-novel" in res.stderr
+    res = subprocess.run([*cmd, "--split", "val-novel", "--workers", "1"], capture_output=True,
+                         text=True, check=False)  # fmt: skip
+    assert res.returncode == 0, res.stderr
+    info = json.loads((tmp_path / "annotations.json").read_text())["info"]
+    assert info["cell"]["id"] == 2 and info["split"] == "val-novel"

@@ -3,6 +3,8 @@
 Writes DIR/annotations.json (COCO, masks as compressed RLE, material tag and object id per
 annotation), DIR/rgb/NNNNNN.png and DIR/depth/NNNNNN.png (16-bit, millimetres, 0 = invalid).
 Re-running the same command resumes an interrupted run; the same seed gives identical files.
+With ``--cell ID`` the scenes are those of one simulated cell (fixed mount, tote, light and
+product catalogue drawn from the shifted domain; model_export/sim/cell.py).
 """
 
 from __future__ import annotations
@@ -40,7 +42,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
             f"{seen.start:03d}-{seen.stop - 1:03d} of pybullet_data/random_urdfs and the "
             "training ranges of camera, container and light; val-novel and test-novel draw "
             "disjoint objects and shifted ranges (docs/simulation.md); each split gets "
-            "different scenes for the same seed"
+            "different scenes for the same seed. With --cell: val-novel or test-novel, the "
+            "object pool of the cell's catalogue"
         ),
     )
     parser.add_argument(
@@ -65,6 +68,16 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         default=f"{DEFAULT_SIZE[0]}x{DEFAULT_SIZE[1]}",  # argparse passes it through _size
         metavar="HxW",
         help=f"image height x width in pixels, at most {MAX_SIZE[0]}x{MAX_SIZE[1]}",
+    )
+    parser.add_argument(
+        "--cell",
+        type=int,
+        default=None,
+        metavar="ID",
+        help="generate the scenes of simulated cell ID (0 or more): one camera mount, tote, "
+        "light, exposure and product catalogue drawn once from the shifted domain for this "
+        "seed and ID, the scenes varying which products lie in the bin, how many and how "
+        "they fall (docs/simulation.md#cells)",
     )
     parser.add_argument(
         "--workers",
@@ -101,6 +114,7 @@ def run(args: argparse.Namespace) -> int:
             width=width,
             workers=args.workers,
             progress=not args.no_progress,
+            cell=args.cell,
         )
     except SimError as exc:
         print(f"mmrnet sim: error: {exc}", file=sys.stderr)

@@ -1,13 +1,13 @@
 """Drop, settle and render one bin scene in a pybullet client (DIRECT mode, TinyRenderer).
 
 Everything random about a scene is drawn from one ``numpy.random.Generator`` seeded from
-``(seed, split, index)``, and the physics world is reset before each scene, so a scene is the same
-whichever worker renders it and whatever it rendered before.
+``(seed, split, index)`` (a cell's: ``(seed, CELL_CODE, cell id, split, index)``): first its plan
+(``plan.py``), then the image-space effects. The physics world is reset before each scene, so a
+scene is the same whichever worker renders it and whatever it rendered before.
 """
 
 from __future__ import annotations
 
-import colorsys
 import os
 import shutil
 import sys
@@ -19,12 +19,7 @@ from typing import Any
 import cv2
 import numpy as np
 
-from model_export.sim.domain import Domain
-from model_export.sim.objects import design_object, random_colour, random_quaternion
-from model_export.sim.pools import (
-    SPLIT_CODE,
-    domain_for_split,
-)
+from model_export.sim.plan import CameraPlan, Drop, ScenePlan, WorldPlan
 from model_export.sim.sensor import (
     ObjectLayer,
     busy_texture,
@@ -44,13 +39,6 @@ MAX_SETTLE_STEPS = 240  # 2 s of simulated time at most
 SETTLE_CHECK_EVERY = 15
 SETTLE_LIN_VEL = 0.03  # m/s: below this for every object the pile is considered settled
 SETTLE_ANG_VEL = 0.5  # rad/s
-TEXTURE_BANK = 32  # distinct busy tray textures (tinted per scene, so the look varies more)
-TRAY_HALF_INNER = 0.17  # objects are dropped over +-this (m) around the tray centre
-
-
-def scene_rng(seed: int, split: str, index: int) -> np.random.Generator:
-    """The generator every random choice of one scene comes from."""
-    return np.random.default_rng([int(seed), SPLIT_CODE[split], int(index)])
 
 
 @dataclass
@@ -92,8 +80,8 @@ class SceneSimulator:
 
     # -- world ----------------------------------------------------------------------------
 
-    def _reset_world(self, rng: np.random.Generator, domain: Domain) -> float:
-        """Ground, container and their looks; returns the half-size (m) objects drop within."""
+    def _reset_world(self, world: WorldPlan) -> None:
+        """Ground and container as ``world`` plans them."""
         p, c = self.p, self.client
         p.resetSimulation(physicsClientId=c)
         p.setGravity(0, 0, -9.81, physicsClientId=c)
@@ -107,40 +95,28 @@ class SceneSimulator:
         plane = p.loadURDF(
             os.path.join(self.data_path, "plane.urdf"), [0, 0, -0.001], physicsClientId=c
         )
-        floor = random_colour(rng, sat=(0.0, 0.4), val=(0.2, 0.8))
-        p.changeVisualShape(plane, -1, rgbaColor=[*floor, 1.0], physicsClientId=c)
-        if rng.random() < domain.floor_textured:
-            self._texture(plane, rng, domain)
-        kinds = list(domain.containers)
-        probs = np.array([domain.containers[k] for k in kinds])
-        kind = kinds[int(rng.choice(len(kinds), p=probs / probs.sum()))]
-        hue = rng.uniform(*domain.container_hue)
-        tint = [*colorsys.hsv_to_rgb(hue, rng.uniform(0.0, 0.7), rng.uniform(0.45, 1.0)), 1.0]
-        yaw = rng.uniform(-0.3, 0.3)
-        if kind == "traybox":
+        p.changeVisualShape(plane, -1, rgbaColor=[*world.floor_rgb, 1.0], physicsClientId=c)
+        if world.floor_texture is not None:
+            self._texture(plane, world.floor_texture)
+        if world.container == "traybox":
             parts = [
                 p.loadURDF(
                     os.path.join(self.data_path, "tray", "traybox.urdf"),
                     [0, 0, 0],
-                    p.getQuaternionFromEuler([0, 0, yaw]),
+                    p.getQuaternionFromEuler([0, 0, world.yaw_rad]),
                     useFixedBase=True,
                     physicsClientId=c,
                 )
             ]
-            drop_half = TRAY_HALF_INNER
         else:
-            half = rng.uniform(*domain.container_half_m, 2)
-            wall = rng.uniform(*domain.wall_height_m[kind])
-            parts = self._build_container(half, wall, yaw)
-            drop_half = float(min(half)) - 0.03
+            assert world.inner_half_m is not None and world.wall_height_m is not None
+            parts = self._build_container(world.inner_half_m, world.wall_height_m, world.yaw_rad)
         for part in parts:
-            p.changeVisualShape(part, -1, rgbaColor=tint, physicsClientId=c)
-        if rng.random() < domain.container_textured:
-            # A busy container floor makes RGB alone harder; the tray mesh and boxes have UVs.
-            self._texture(parts[0], rng, domain)
-        return drop_half
+            p.changeVisualShape(part, -1, rgbaColor=[*world.tint_rgb, 1.0], physicsClientId=c)
+        if world.container_texture is not None:
+            self._texture(parts[0], world.container_texture)
 
-    def _build_container(self, half: np.ndarray, wall: float, yaw: float) -> list[int]:
+    def _build_container(self, half: list[float], wall: float, yaw: float) -> list[int]:
         """A floor slab and four walls (fixed bodies) with inner half-size ``half``; floor first."""
         p, c = self.p, self.client
         t = 0.01  # slab thickness
@@ -172,10 +148,7 @@ class SceneSimulator:
             )
         return bodies
 
-    def _texture(self, body: int, rng: np.random.Generator, domain: Domain) -> None:
-        # The shifted domain draws from its own half of the bank: patterns training never saw.
-        offset = 0 if domain.name == "seen" else TEXTURE_BANK
-        k = offset + int(rng.integers(0, TEXTURE_BANK))
+    def _texture(self, body: int, k: int) -> None:
         tex_id = self.p.loadTexture(self._tray_texture(k), physicsClientId=self.client)
         self.p.changeVisualShape(body, -1, textureUniqueId=tex_id, physicsClientId=self.client)
 
@@ -195,33 +168,19 @@ class SceneSimulator:
             os.replace(tmp, path)
         return path
 
-    def _drop_objects(
-        self, rng: np.random.Generator, split: str, domain: Domain, drop_half: float
-    ) -> list[dict[str, Any]]:
-        """Create the scene's objects above the container without overlap; return their specs.
-
-        With ``domain.cluster_prob`` a run of 3-8 of them are identical items (same shape, size
-        and look), as a bin of one product holds.
-        """
+    def _drop_objects(self, drops: list[Drop]) -> list[dict[str, Any]]:
+        """Create the planned objects above the container without overlap; return their specs."""
         p, c = self.p, self.client
-        lo_n, hi_n = domain.objects_per_scene
-        n = int(rng.integers(lo_n, hi_n + 1))
-        designs = [design_object(rng, split, domain) for _ in range(n)]
-        if n >= 4 and rng.random() < domain.cluster_prob:
-            first = int(rng.integers(0, n - 2))
-            for i in range(first + 1, min(n, first + int(rng.integers(3, 9)))):
-                designs[i] = designs[first]
         specs: list[dict[str, Any]] = []
         top = 0.03  # height of the highest object so far: new ones start above it
-        for design in designs:
+        for drop in drops:
+            design, (x, y), quat = drop.design, drop.xy, drop.orientation_xyzw
             col, vis = self._shapes(design)
-            xy = rng.uniform(-drop_half, drop_half, 2)
-            quat = random_quaternion(rng)
             body = p.createMultiBody(
                 baseMass=design["mass"],
                 baseCollisionShapeIndex=col,
                 baseVisualShapeIndex=vis,
-                basePosition=[xy[0], xy[1], 1.0],
+                basePosition=[x, y, 1.0],
                 baseOrientation=quat,
                 physicsClientId=c,
             )
@@ -229,9 +188,9 @@ class SceneSimulator:
             # and a short fall keeps the settle fast.
             lo, hi = p.getAABB(body, physicsClientId=c)
             z = top + 0.005 - (lo[2] - 1.0)
-            p.resetBasePositionAndOrientation(body, [xy[0], xy[1], z], quat, physicsClientId=c)
+            p.resetBasePositionAndOrientation(body, [x, y, z], quat, physicsClientId=c)
             top = z + (hi[2] - 1.0)
-            p.changeDynamics(body, -1, lateralFriction=rng.uniform(0.4, 1.0), physicsClientId=c)
+            p.changeDynamics(body, -1, lateralFriction=drop.friction, physicsClientId=c)
             specs.append(
                 {
                     "body": body,
@@ -239,6 +198,7 @@ class SceneSimulator:
                     "kind": design["kind"],
                     "material": design["material"],
                     "params": design["params"],
+                    "item": drop.item,
                 }
             )
         return specs
@@ -292,45 +252,24 @@ class SceneSimulator:
     # -- camera ---------------------------------------------------------------------------
 
     def _camera(
-        self, rng: np.random.Generator, domain: Domain, height: int, width: int
-    ) -> tuple[list[float], list[float], dict[str, float], dict[str, Any]]:
-        p = self.p
-        target = [rng.uniform(-0.03, 0.03), rng.uniform(-0.03, 0.03), 0.02]
-        roll = rng.uniform(*domain.camera_roll_deg) * rng.choice([-1.0, 1.0])
-        view = p.computeViewMatrixFromYawPitchRoll(
-            cameraTargetPosition=target,
-            distance=rng.uniform(*domain.camera_distance_m),
-            yaw=rng.uniform(0.0, 360.0),
+        self, cam: CameraPlan, height: int, width: int
+    ) -> tuple[list[float], list[float], dict[str, float]]:
+        """View and projection matrices and the intrinsics of the planned camera."""
+        view = self.p.computeViewMatrixFromYawPitchRoll(
+            cameraTargetPosition=cam.target,
+            distance=cam.distance_m,
+            yaw=cam.yaw_deg,
             # Tilt from vertical; exactly -90 degrees of pitch is degenerate.
-            pitch=-90.0 + rng.uniform(*domain.camera_tilt_deg),
-            roll=float(roll),
+            pitch=-90.0 + cam.tilt_deg,
+            roll=cam.roll_deg,
             upAxisIndex=2,
         )
-        fov_v = rng.uniform(*domain.fov_deg)
-        proj = p.computeProjectionMatrixFOV(fov_v, width / height, NEAR_M, FAR_M)
-        fy = height / (2.0 * np.tan(np.radians(fov_v) / 2.0))
+        proj = self.p.computeProjectionMatrixFOV(cam.fov_deg, width / height, NEAR_M, FAR_M)
+        fy = height / (2.0 * np.tan(np.radians(cam.fov_deg) / 2.0))
         # Square pixels, principal point at the image centre in the pixel-centre convention
         # (pixel (0, 0) is centred at 0, 0): that is how pybullet's projection maps NDC to pixels.
         intr = {"fx": float(fy), "fy": float(fy), "cx": (width - 1) / 2.0, "cy": (height - 1) / 2.0}
-        elevation = np.radians(rng.uniform(*domain.light_elevation_deg))
-        azimuth = rng.uniform(0.0, 2.0 * np.pi)
-        colour = rng.uniform(0.9, 1.0, 3)
-        colour[int(rng.integers(0, 3))] -= rng.uniform(*domain.light_colour_drop)
-        ambient = rng.uniform(*domain.light_ambient)
-        light = {
-            "lightDirection": [
-                float(np.cos(elevation) * np.cos(azimuth)),
-                float(np.cos(elevation) * np.sin(azimuth)),
-                float(np.sin(elevation)),
-            ],
-            "lightColor": colour.tolist(),
-            "lightDistance": 2.0,
-            "lightAmbientCoeff": ambient,
-            "lightDiffuseCoeff": rng.uniform(0.35, 0.65),
-            "lightSpecularCoeff": rng.uniform(0.1, 0.5),
-            "shadow": int(rng.random() < 0.5),
-        }
-        return view, proj, intr, light
+        return view, proj, intr
 
     def _render(
         self,
@@ -360,20 +299,20 @@ class SceneSimulator:
 
     # -- one scene ------------------------------------------------------------------------
 
-    def render_scene(
-        self, seed: int, split: str, index: int, height: int, width: int
+    def render(
+        self, rng: np.random.Generator, plan: ScenePlan, height: int, width: int
     ) -> SceneResult:
-        """Build, settle and render scene ``index`` of ``split``; deterministic in its inputs."""
+        """Build, settle and render ``plan``; ``rng``, the generator that drew it, then draws the
+        image-space effects. Deterministic in its inputs."""
         p, c = self.p, self.client
-        rng = scene_rng(seed, split, index)
         t0 = time.perf_counter()
-        domain = domain_for_split(split)
-        drop_half = self._reset_world(rng, domain)
-        specs = self._drop_objects(rng, split, domain, drop_half)
+        self._reset_world(plan.world)
+        specs = self._drop_objects(plan.drops)
         t1 = time.perf_counter()
         steps = self._settle([s["body"] for s in specs])
         t2 = time.perf_counter()
-        view, proj, intr, light = self._camera(rng, domain, height, width)
+        view, proj, intr = self._camera(plan.camera, height, width)
+        light = plan.light
         rgb, depth, seg = self._render(height, width, view, proj, light, segmentation=True)
         assert seg is not None
         layers: list[ObjectLayer] = []
@@ -396,6 +335,7 @@ class SceneSimulator:
                     "pose": {"position": list(position), "orientation_xyzw": list(orientation)},
                     "visible_centroid_m": points[mask].mean(axis=0).tolist(),
                     "visible_normal": visible_normal(points[mask]),
+                    **({} if s["item"] is None else {"catalogue_item": s["item"]}),
                 }
             )
         behind_rgb = behind_depth = None
@@ -408,7 +348,7 @@ class SceneSimulator:
                 height, width, view, proj, light, segmentation=False
             )
         t3 = time.perf_counter()
-        final_rgb, highlights = compose_rgb(rng, rgb, behind_rgb, layers, domain.exposure_gain)
+        final_rgb, highlights = compose_rgb(rng, rgb, behind_rgb, layers, plan.exposure_gain)
         sensor_params = {
             "noise_k": rng.uniform(0.8e-3, 2.0e-3),  # sigma = k z^2: ~0.5-1.3 mm at 0.8 m
             "edge_jump_m": rng.uniform(0.008, 0.02),

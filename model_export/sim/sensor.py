@@ -98,7 +98,10 @@ def compose_rgb(
         mb = m[ys, xs]
         region = out[ys, xs]
         if layer.material == "textured":
-            tex = busy_texture(rng, mb.shape[0], mb.shape[1])
+            # A cell's product has one print ("print_seed"); elsewhere each object gets its own.
+            seed = layer.params.get("print_seed")
+            tex_rng = rng if seed is None else np.random.default_rng(int(seed))
+            tex = busy_texture(tex_rng, mb.shape[0], mb.shape[1])
             # Multiply keeps the renderer's shading on top of the pattern.
             shade = region.mean(axis=2, keepdims=True) / max(float(region[mb].mean()), 1e-3)
             region[mb] = np.clip(tex * shade * 0.8, 0, 1)[mb]

@@ -25,6 +25,8 @@ from typing import Any
 import cv2
 import numpy as np
 
+from model_export.sim.cell import Cell, draw_cell
+from model_export.sim.plan import split_scene
 from model_export.sim.pools import SPLITS, check_size, pool_description
 
 FORMAT_VERSION = 3  # bump when a change would make old sidecars inconsistent with new scenes
@@ -90,6 +92,8 @@ def encode_objects(objects: list[dict[str, Any]]) -> list[dict[str, Any]]:
                     if obj.get("visible_normal") is not None
                     else None
                 ),
+                # Cell scenes only: which catalogue product this is (a split's has no key).
+                **({"catalogue_item": obj["catalogue_item"]} if "catalogue_item" in obj else {}),
             }
         )
     return anns
@@ -98,11 +102,12 @@ def encode_objects(objects: list[dict[str, Any]]) -> list[dict[str, Any]]:
 # -- worker side -------------------------------------------------------------------------------
 
 _SIM: Any = None  # the per-process SceneSimulator (one pybullet client per worker)
+_CELL: Cell | None = None  # the cell being generated, drawn once per worker
 _JOB: dict[str, Any] = {}
 
 
 def _init_worker(job: dict[str, Any], ignore_sigint: bool) -> None:
-    global _SIM
+    global _SIM, _CELL
     if ignore_sigint:
         # The parent handles Ctrl-C and terminates the pool; finished scenes stay on disk.
         signal.signal(signal.SIGINT, signal.SIG_IGN)
@@ -113,6 +118,7 @@ def _init_worker(job: dict[str, Any], ignore_sigint: bool) -> None:
 
     _JOB.clear()
     _JOB.update(job)
+    _CELL = draw_cell(job["seed"], job["split"], job["cell"]) if "cell" in job else None
     _SIM = SceneSimulator(scratch_dir=job["scratch"])
 
 
@@ -126,7 +132,11 @@ def _close_worker() -> None:
 def _render_one(index: int) -> tuple[int, dict[str, float]]:
     """Render scene ``index`` and write its PNGs, then its sidecar. Returns timings."""
     out = Path(_JOB["out"])
-    res = _SIM.render_scene(_JOB["seed"], _JOB["split"], index, _JOB["height"], _JOB["width"])
+    if _CELL is None:
+        rng, plan = split_scene(_JOB["seed"], _JOB["split"], index)
+    else:
+        rng, plan = _CELL.scene(index)
+    res = _SIM.render(rng, plan, _JOB["height"], _JOB["width"])
     t0 = time.perf_counter()
     name = f"{index:06d}.png"
     _atomic_write_png(out / "rgb" / name, np.ascontiguousarray(res.rgb[:, :, ::-1]))
@@ -160,8 +170,11 @@ def _check_config(out: Path, config: dict[str, Any]) -> None:
     if path.exists():
         old = json.loads(path.read_text(encoding="utf-8"))
         if old != config:
+            # Over both key sets: a cell folder resumed without --cell names its cell too.
             diff = ", ".join(
-                f"{k}: {old.get(k)!r} -> {v!r}" for k, v in config.items() if old.get(k) != v
+                f"{k}: {old.get(k)!r} -> {config.get(k)!r}"
+                for k in sorted(old.keys() | config.keys())
+                if old.get(k) != config.get(k)
             )
             raise SimError(
                 f"{out} holds scenes generated with other settings ({diff}); "
@@ -216,16 +229,19 @@ def merge_annotations(out: Path, config: dict[str, Any], num_scenes: int) -> dic
         for ann in part["annotations"]:
             annotations.append({"id": ann_id, "image_id": i, **ann})
             ann_id += 1
+    info = {
+        "split": config["split"],
+        "seed": config["seed"],
+        "num_scenes": num_scenes,
+        "height": config["height"],
+        "width": config["width"],
+        "object_pool": pool_description(config["split"]),
+        "generator": config["generator"],
+    }
+    if "cell" in config:  # a split's info has no such key: its annotations.json is unchanged
+        info["cell"] = draw_cell(config["seed"], config["split"], config["cell"]).record()
     coco = {
-        "info": {
-            "split": config["split"],
-            "seed": config["seed"],
-            "num_scenes": num_scenes,
-            "height": config["height"],
-            "width": config["width"],
-            "object_pool": pool_description(config["split"]),
-            "generator": config["generator"],
-        },
+        "info": info,
         "images": images,
         "annotations": annotations,
         "categories": [{"id": 1, "name": "object"}],
@@ -245,11 +261,14 @@ def generate(
     progress: bool = True,
     on_scene: Callable[[int, dict[str, float]], None] | None = None,
     limit: int | None = None,
+    cell: int | None = None,
 ) -> Path:
     """Generate (or resume) a dataset; return the path of annotations.json.
 
-    ``limit`` renders at most that many pending scenes and skips the merge (used by tests and
-    to stop early on purpose); ``on_scene`` is called with each finished scene's timings.
+    ``cell``: the scenes of that cell (model_export/sim/cell.py) of ``split``, a shifted one,
+    instead of the split's own. ``limit`` renders at most that many pending scenes and skips the
+    merge (used by tests and to stop early on purpose); ``on_scene`` is called with each finished
+    scene's timings.
     """
     if split not in SPLITS:
         raise SimError(f"unknown split {split!r}; choose one of {', '.join(SPLITS)}")
@@ -259,6 +278,8 @@ def generate(
         raise SimError("--workers must be at least 1")
     try:
         check_size(height, width)
+        if cell is not None:
+            draw_cell(seed, split, cell)  # a split or id a cell cannot have is refused here
     except ValueError as exc:
         raise SimError(str(exc)) from None
     out_path = Path(out)
@@ -270,6 +291,8 @@ def generate(
         "height": int(height),
         "width": int(width),
         "generator": generator_name(),
+        # Only for a cell: a split's config.json stays as it was, so its folders resume.
+        **({} if cell is None else {"cell": int(cell)}),
     }
     _check_config(out_path, config)
     # A run killed mid-write can leave *.tmp files (never a truncated final file): drop them.
@@ -308,7 +331,7 @@ def _run_all(
         bar = tqdm(
             total=len(todo),
             unit="scene",
-            desc=f"sim {job['split']}",
+            desc=f"sim {job['split']}" + (f" cell {job['cell']}" if "cell" in job else ""),
             disable=not progress,
             dynamic_ncols=True,
         )
