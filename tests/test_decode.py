@@ -98,21 +98,38 @@ def outcome(data: bytes) -> np.ndarray | tuple[str, str, str]:
 
 
 def opencv_only(monkeypatch: pytest.MonkeyPatch, data: bytes) -> object:
+    """``outcome`` with simplejpeg refusing every JPEG, as it refuses those it leaves to OpenCV."""
+
+    def refuse(*_: object) -> None:
+        raise ValueError("simplejpeg is off for this comparison")
+
     with monkeypatch.context() as m:
-        m.setattr(decode, "_decode_jpeg_rgb", lambda *_: None)
+        m.setattr(simplejpeg, "decode_jpeg_header", refuse)
         return outcome(data)
+
+
+def decoded_by_simplejpeg(monkeypatch: pytest.MonkeyPatch, data: bytes) -> tuple[object, bool]:
+    """``outcome``, and whether it is the image simplejpeg decoded."""
+    real, decoded = simplejpeg.decode_jpeg, []
+
+    def spy(*args: object, **kwargs: object) -> np.ndarray:
+        decoded.append(real(*args, **kwargs))
+        return decoded[-1]
+
+    with monkeypatch.context() as m:
+        m.setattr(simplejpeg, "decode_jpeg", spy)
+        got = outcome(data)
+    return got, any(got is image for image in decoded)
 
 
 @pytest.mark.parametrize("name", FAST)
 def test_colour_jpeg_is_bit_exact_with_opencv(name: str, monkeypatch) -> None:
-    data = FAST[name]
-    fast = decode._decode_jpeg_rgb(data, decode.rgb_size(data, 10**8))
-    assert fast is not None, "took the OpenCV path"
-    expected = opencv_only(monkeypatch, data)
-    assert isinstance(expected, np.ndarray)
+    fast, by_simplejpeg = decoded_by_simplejpeg(monkeypatch, FAST[name])
+    assert by_simplejpeg, "took the OpenCV path"
+    expected = opencv_only(monkeypatch, FAST[name])
+    assert isinstance(fast, np.ndarray) and isinstance(expected, np.ndarray)
     assert fast.dtype == expected.dtype == np.uint8 and fast.shape == expected.shape
     np.testing.assert_array_equal(fast, expected)
-    np.testing.assert_array_equal(outcome(data), expected)
 
 
 def test_rgb_order_is_kept() -> None:
@@ -124,9 +141,9 @@ def test_rgb_order_is_kept() -> None:
 
 @pytest.mark.parametrize("name", FALLBACK)
 def test_other_jpegs_keep_opencvs_result_code_and_message(name: str, monkeypatch) -> None:
-    data = FALLBACK[name]
-    assert decode._decode_jpeg_rgb(data, decode.rgb_size(data, 10**8)) is None
-    got, expected = outcome(data), opencv_only(monkeypatch, data)
+    got, by_simplejpeg = decoded_by_simplejpeg(monkeypatch, FALLBACK[name])
+    assert not by_simplejpeg
+    expected = opencv_only(monkeypatch, FALLBACK[name])
     if isinstance(expected, np.ndarray):
         assert isinstance(got, np.ndarray)
         np.testing.assert_array_equal(got, expected)

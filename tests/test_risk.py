@@ -9,9 +9,11 @@ import pytest
 
 pytest.importorskip("sklearn")
 
+from sklearn.ensemble import GradientBoostingClassifier
+
 from model_export.risk.fit import (
     FRAME_FALSE_ALARM,
-    _trees,
+    TREES,
     centred_isotonic,
     export_trees,
     fit_risk,
@@ -42,7 +44,7 @@ def _synthetic(n: int, seed: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
 
 def test_numpy_trees_equal_sklearn() -> None:
     x, bad, _ = _synthetic(600, 0)
-    clf = _trees(x, bad.astype(int), seed=0)
+    clf = GradientBoostingClassifier(random_state=0, **TREES).fit(x, bad.astype(int))
     init, trees = export_trees(clf)
     model = RiskModel(FEATURES, init, clf.learning_rate, trees, np.array([0.0, 1.0]),
                       np.array([0.0, 1.0]), 0.5, {})  # fmt: skip

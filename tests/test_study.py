@@ -472,24 +472,25 @@ def test_concat_passes_are_truly_unimodal() -> None:
 
 
 def test_the_collapse_is_read_with_our_stronger_modality_off() -> None:
-    from model_export.study.report import _dominant_modality_sentence as sentence
+    from model_export.study.report import retention
 
-    def _dominant_modality_sentence(study: dict) -> list[str]:
-        return sentence(StudyResult.from_json(study))
+    def retention_text(study: dict) -> str:
+        """The retention paragraph: a line per Table B row, then the stronger-modality one."""
+        return "\n".join(retention(StudyResult.from_json(study)))
 
     study = _method_study()
-    assert _dominant_modality_sentence(study) == []  # no single-modality baselines yet
+    assert "stronger" not in retention_text(study)  # no single-modality baselines yet
     study["variants"]["rgb"] = _variant({"fused": 20.0, "depth_only": 0.0, "rgb_only": 20.0}, 0.5)
     study["variants"]["depth"] = _variant({"fused": 30.0, "depth_only": 30.0, "rgb_only": 0.0}, 0.5)
     study["variants"]["concat"] = _variant(
         {"fused": 40.0, "depth_only": 35.0, "rgb_only": 8.0}, 0.5
     )
-    text = "\n".join(_dominant_modality_sentence(study))
+    text = retention_text(study)
     assert "depth is the stronger single modality" in text and "depth-only 30.0" in text
     # depth off: concat keeps 8/40, gated_nodel 40/50, gated 30/49
     assert "keep 20% (concat) and 80% (gated)" in text and "against 61% with dynamic" in text
     study["variants"]["rgb"]["splits"]["test"]["ap"]["fused"]["mask_ap"] = 35.0
-    text = "\n".join(_dominant_modality_sentence(study))
+    text = retention_text(study)
     assert "RGB is the stronger" in text and "keep 88% (concat) and 2% (gated)" in text
 
 
