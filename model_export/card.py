@@ -18,6 +18,7 @@ from typing import TYPE_CHECKING, Any
 from model_export.checkpoint.meta import is_complete, segments_of
 from model_export.evaluation import EvalReport
 from model_export.machine import cpu_model
+from model_export.model.config import ModelConfig
 from model_export.plain import from_plain
 from model_export.quantization.gate import GATE_SPLIT, quality_gate
 from service.contract import CONDITIONS, Condition
@@ -33,7 +34,7 @@ CARD = """\
 
 - Variant: `{variant}` (dynamic ensemble: {dynamic_ensemble}), {parameters_m} M parameters, \
 ONNX opset {onnx_opset}, {size_mib} MiB
-- Input: {input_height}x{input_width}, backbone ResNet-{backbone_depth} to layer3 (GroupNorm), x2
+- Input: {input}, backbone {trunk}, x2
 - Passes: {passes}
 - Training command: `{command}`
 - Data: {data}; {train_scenes} training scenes
@@ -56,6 +57,10 @@ ONNX opset {onnx_opset}, {size_mib} MiB
 ## 3D pick points (`mmrnet geometry-eval`)
 
 {geometry_3d}
+
+## Camera shapes (`mmrnet eval-shapes`)
+
+{input_shapes}
 {quantization}"""
 SNAPSHOT = " (a snapshot: the run's schedule was not finished)"
 SEGMENTS = """\
@@ -229,9 +234,8 @@ def render_card(card: dict[str, Any]) -> str:
     return CARD.format(
         **{k: card[k] for k in ("name", "version", "variant", "dynamic_ensemble", "sha256")},
         **{k: card[k] for k in ("parameters_m", "onnx_opset", "size_mib")},
-        input_height=m["input_height"],
-        input_width=m["input_width"],
-        backbone_depth=m["backbone_depth"],
+        input=_input_md(m),
+        trunk=ModelConfig(**m).trunk_label,
         passes=", ".join(card["passes"]),
         command=t["command"],
         data=json.dumps(t["data"]),
@@ -247,7 +251,26 @@ def render_card(card: dict[str, Any]) -> str:
         evaluation=_evaluation_md(card.get("evaluation") or {}),
         pick_risk=_pick_risk_md(card.get("pick_risk")),
         geometry_3d=_geometry_md(card.get("geometry_3d")),
+        input_shapes=_input_shapes_md(card.get("input_shapes")),
         quantization=_quantization_md(card),
+    )
+
+
+def _input_md(m: dict[str, Any]) -> str:
+    if m.get("dynamic_input"):
+        short = min(m["input_height"], m["input_width"])
+        return f"any shape, short side {short} (trained), padded to a multiple of 16"
+    return f"{m['input_height']}x{m['input_width']}"
+
+
+def _input_shapes_md(record: dict[str, Any] | None) -> str:
+    if not record:
+        return "Not measured (a fixed-input model is letterboxed into its input)."
+    from model_export.shapes import ShapeRow, render
+
+    rows = render([ShapeRow(**r) for r in record["rows"]])
+    return (
+        f"Command: `{record['command']}` on {record['cpu']}, {record['threads']} threads.\n\n{rows}"
     )
 
 

@@ -51,8 +51,9 @@ def load_predictor(
     onnx: Path | None,
     threads: int,
     test_time: dict[str, Any] | None = None,
-) -> tuple[Predictor, tuple[int, int], float, str]:
-    """(predictor, model input size, score threshold, description) for a checkpoint or ONNX file.
+) -> tuple[Predictor, tuple[int, int], int | None, str]:
+    """(predictor, model input size, trained short side of a dynamic-input model or None,
+    description) for a checkpoint or ONNX file.
 
     ``test_time`` overrides inference-only settings of a checkpoint (an ONNX file has its own).
     """
@@ -65,16 +66,13 @@ def load_predictor(
         torch.set_num_threads(threads)
         model, _ = load_checkpoint(checkpoint, test_time)
         c = model.config
-        return (
-            TorchPredictor(model),
-            (c.input_height, c.input_width),
-            c.score_threshold,
-            str(checkpoint),
-        )
+        size = (c.input_height, c.input_width)
+        short_side = min(size) if c.dynamic_input else None
+        return TorchPredictor(model), size, short_side, str(checkpoint)
     predictor = OnnxPredictor(onnx, threads)
-    meta = predictor.session.get_modelmeta().custom_metadata_map
-    size = (int(meta["input_height"]), int(meta["input_width"]))
-    return predictor, size, float(meta["score_threshold"]), str(onnx)
+    info = predictor.model.info
+    short_side = info.short_side if info.input_stride is not None else None
+    return predictor, (info.input_height, info.input_width), short_side, str(onnx)
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -92,19 +90,32 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         default=0.5,
         help="detections at or above this take part in MC (the service's default)",
     )
+    parser.add_argument(
+        "--short-side",
+        type=int,
+        help="feed a dynamic-input model scenes at their own aspect ratio with this short side "
+        "(default: the size it was trained at); a fixed-input model is always letterboxed",
+    )
     parser.add_argument("--card", type=Path, help="model card JSON to write the metrics into")
     parser.add_argument("--threads", type=int, default=2, help="CPU threads for inference")
     add_test_time_arguments(parser)
 
 
 def run(args: argparse.Namespace) -> int:
-    predictor, size, _, source = load_predictor(
+    predictor, size, short_side, source = load_predictor(
         args.checkpoint, args.onnx, args.threads, test_time_overrides(args)
     )
+    if args.short_side is not None:
+        if short_side is None:
+            raise SystemExit(
+                f"{source} has a fixed input size {size}: --short-side needs a "
+                "model of dynamic input size"
+            )
+        short_side = args.short_side
     args.out.mkdir(parents=True, exist_ok=True)
     splits = {}
     for root in args.data:
-        dataset = BinPickingDataset(root, size, limit=args.limit)
+        dataset = BinPickingDataset(root, size, limit=args.limit, short_side=short_side)
         ev = evaluate_split(predictor, dataset, root.name, args.score_threshold)
         splits[root.name] = ev.summary
         detections = [asdict(r) for r in ev.detections]

@@ -1,7 +1,8 @@
 """The `mmrnet` command line: one entry point, one subcommand per job.
 
 Each subcommand lives in its own module exposing ``add_arguments(parser)`` and
-``run(args) -> int``. Modules keep heavy imports (torch, pybullet, onnxruntime)
+``run(args) -> int`` (or in a class of them, named ``module:Class``, where one concept's
+``cli.py`` holds two commands). Modules keep heavy imports (torch, pybullet, onnxruntime)
 inside ``run`` so that ``mmrnet --help`` works on a serving-only install.
 """
 
@@ -23,6 +24,10 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "train": ("model_export.train", "train an MMRNet variant"),
     "export": ("model_export.export", "export a trained checkpoint to ONNX with its model card"),
     "eval": ("model_export.evaluate", "evaluate a model: COCO AP per condition and MC scores"),
+    "eval-shapes": (
+        "model_export.shapes",
+        "fused mask AP and call time of a dynamic-input model at other camera shapes",
+    ),
     "study": ("model_export.study", "reproduce the paper's study on the simulated data"),
     "quantize": (
         "model_export.quantization.cli",
@@ -39,6 +44,14 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "geometry-eval": (
         "model_export.geometry_eval",
         "measure the served 3D (centroids, normals) against the simulator's ground truth",
+    ),
+    "label-export": (
+        "model_export.labelling.cli:LabelExport",
+        "export captured frames as a labelling job (COCO, the service's masks as drafts)",
+    ),
+    "label-import": (
+        "model_export.labelling.cli:LabelImport",
+        "import a labelling tool's COCO export of a job as train and held-out datasets",
     ),
     "serve": ("service.api.serve", "run the HTTP inference service"),
 }
@@ -60,13 +73,16 @@ def build_parser() -> argparse.ArgumentParser:
         description="MMRNet: multimodal (RGB-D) instance segmentation with consistency scores.",
     )
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
-    for name, (module_name, help_text) in COMMANDS.items():
+    for name, (target, help_text) in COMMANDS.items():
+        module_name, _, attribute = target.partition(":")
         try:
             module = importlib.import_module(module_name)
         except ModuleNotFoundError as exc:  # a module not written yet, or an extra not installed
             if exc.name and exc.name.startswith(("model_export", "service")):
                 continue
             raise
+        if attribute:
+            module = getattr(module, attribute)
         cmd = sub.add_parser(
             name,
             help=help_text,
