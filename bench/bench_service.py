@@ -12,10 +12,15 @@
 4. The 3D step (centroid, extent, pick point per object, pick order) as a share of a fused
    request's server time at 480x640 with 20 objects (goal <= 5%): its own stage time, and the
    request with intrinsics against the same request without (3D off), interleaved.
+5. Upload sizes: each stage of a request at 640x480, 1280x720 and 1944x1200 (interleaved), the
+   model input each is fed, and the model's time against the pixels it is fed (a dynamic-input
+   model's should grow in proportion, within 10%); what the service adds for a large upload
+   (decode, resize, mask paste + RLE at the upload's size) is the rest of the total.
 
     .venv/bin/python bench/bench_service.py [--model models/mmrnet_default.onnx] [--seconds 15]
         [--rounds 3]
     .venv/bin/python bench/bench_service.py --only-3d     # section 4 alone
+    .venv/bin/python bench/bench_service.py --only-sizes  # section 5 alone
 """
 
 from __future__ import annotations
@@ -271,6 +276,47 @@ def load_risk(settings: Settings) -> tuple[Settings, RiskModel | None]:
         return settings.model_copy(update={"safety_policy": "mc"}), None
 
 
+UPLOAD_SIZES = ((480, 640), (720, 1280), (1200, 1944))  # height, width: 4:3, 16:9, 16:10
+
+
+def bench_sizes(
+    model: OnnxModel, settings: Settings, risk: RiskModel | None, reps: int
+) -> dict[tuple[int, int], dict[str, float]]:
+    """Stage medians (s) of a request per upload size, interleaved, with the model input
+    (``input_pixels``) each is fed."""
+    params = request_params(settings, model)
+    runs = {
+        size: functools.partial(_timed_request, model, settings, params, *load_scene(*size), risk)
+        for size in UPLOAD_SIZES
+    }
+    out = {}
+    for (h, w), rows in interleaved(runs, reps).items():
+        box = model.info.letterbox(w, h, settings.input_short_side)
+        out[(h, w)] = {**medians(rows), "input_pixels": box.input_width * box.input_height}
+        out[(h, w)]["input"] = f"{box.input_height}x{box.input_width}"  # type: ignore[assignment]
+    return out
+
+
+def print_sizes(sizes: dict[tuple[int, int], dict[str, float]], reps: int) -> None:
+    print(f"\n[5] upload sizes, RGB PNG + 16-bit PNG depth, median of {reps} (ms):")
+    print("    " + f"{'stage':12s}" + "".join(f"{f'{w}x{h}':>11s}" for h, w in sizes))
+    stages = ("decode", "health", "preprocess", "inference", "postprocess", "consistency")
+    for k in (*stages, "risk", "encode", "json", "total"):
+        print("    " + f"{k:12s}" + "".join(f"{r[k] * 1e3:11.1f}" for r in sizes.values()))
+    print("    " + f"{'model input':12s}" + "".join(f"{r['input']:>11s}" for r in sizes.values()))
+    base = next(iter(sizes.values()))
+    for (h, w), r in sizes.items():
+        pixels = r["input_pixels"] / base["input_pixels"]
+        model_time = r["inference"] / base["inference"]
+        print(
+            f"    {w}x{h}: model input {pixels:.2f}x the pixels of 640x480's, model time "
+            f"{model_time:.2f}x ({model_time / pixels:.2f} of proportional; goal within 10%); "
+            f"the service adds {(r['total'] - r['inference']) * 1e3:.1f} ms "
+            f"(decode {r['decode'] * 1e3:.1f}, preprocess {r['preprocess'] * 1e3:.1f}, "
+            f"paste + RLE {r['postprocess'] * 1e3:.1f})"
+        )
+
+
 def bench_mc(n: int, reps: int) -> tuple[float, float]:
     """Median ms of (paste + RLE of 3 x n masks at 480x640) and of the MC score itself."""
     rng = np.random.default_rng(0)
@@ -302,9 +348,19 @@ def main() -> int:
     ap.add_argument("--clients", type=int, default=4)
     ap.add_argument("--rounds", type=int, default=3, help="raw/served rounds per configuration")
     ap.add_argument("--only-3d", action="store_true", help="run section 4 alone")
+    ap.add_argument("--only-sizes", action="store_true", help="run section 5 alone")
+    ap.add_argument(
+        "--short-side", type=int, help="MMRNET_INPUT_SHORT_SIDE (a dynamic-input model's)"
+    )
     args = ap.parse_args()
 
-    settings, risk = load_risk(Settings(model_path=args.model, intra_op_threads=args.threads))
+    settings, risk = load_risk(
+        Settings(
+            model_path=args.model,
+            intra_op_threads=args.threads,
+            input_short_side=args.short_side,
+        )
+    )
     cv2.setNumThreads(settings.opencv_threads)  # as the service's lifespan does
     model = OnnxModel(args.model, intra_op_threads=args.threads)
     model.warmup(2)
@@ -316,6 +372,9 @@ def main() -> int:
     )
     if args.only_3d:
         print_geometry(bench_geometry(model, settings, risk, args.reps), args.reps)
+        return 0
+    if args.only_sizes:
+        print_sizes(bench_sizes(model, settings, risk, args.reps), args.reps)
         return 0
 
     overhead = bench_overhead(model, settings, risk, args.reps)
@@ -349,6 +408,7 @@ def main() -> int:
     )
 
     geometry = bench_geometry(model, settings, risk, args.reps)
+    sizes = bench_sizes(model, settings, risk, args.reps)
 
     # The raw model runs on this upload's own tensors, so its heads see the served detections.
     rgb_bytes, depth_bytes = load_scene(480, 640)
@@ -397,6 +457,7 @@ def main() -> int:
             f"{statistics.median(r.ceiling for r in rounds):.2f}"
         )
     print_geometry(geometry, args.reps)
+    print_sizes(sizes, args.reps)
     return 0
 
 
