@@ -2,13 +2,17 @@
 
 from __future__ import annotations
 
+import logging
 import struct
 import zlib
+from pathlib import Path
 
 import cv2
+import httpx
 import numpy as np
 import pytest
 from api_helpers import files_of, npy_bytes, png_bytes
+from test_hostile_http import loopback_server, settings_for
 
 from service.api.errors import OverloadedError, ServiceError, UnprocessableInputError, http_status
 from service.contract import Modality
@@ -299,3 +303,38 @@ def test_one_table_maps_every_error_to_its_status(
     error: DataplaneError | ServiceError, status: int
 ) -> None:
     assert http_status(error) == status
+
+
+class Records(logging.Handler):
+    def __init__(self) -> None:
+        super().__init__()
+        self.records: list[logging.LogRecord] = []
+
+    def emit(self, record: logging.LogRecord) -> None:
+        self.records.append(record)
+
+
+def test_an_unhandled_error_is_answered_500_and_logged_once(tmp_path: Path) -> None:
+    """A bug in a route, served by uvicorn: the error JSON, and one traceback in the log (the
+    server logged a second one when the error went on up to it)."""
+
+    def bug() -> None:
+        raise RuntimeError("a bug")
+
+    seen = Records()
+    loggers = [logging.getLogger(name) for name in ("mmrnet.api", "uvicorn.error")]
+    with loopback_server(settings_for(tmp_path / "no-model.onnx")) as live:
+        live.app.add_api_route("/bug", bug)
+        for logger in loggers:  # after uvicorn configured its logging (it does not propagate)
+            logger.addHandler(seen)
+        try:
+            r = httpx.get(f"{live.url}/bug", timeout=10)
+        finally:
+            for logger in loggers:
+                logger.removeHandler(seen)
+    assert_error(r, 500, "internal_error")
+    assert "a bug" not in r.text  # never leaked
+    tracebacks = [x for x in seen.records if x.exc_info and "a bug" in str(x.exc_info[1])]
+    assert [(x.name, x.getMessage()) for x in tracebacks] == [
+        ("mmrnet.api", "unhandled error on GET /bug")
+    ]

@@ -15,6 +15,7 @@ from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
 from starlette.exceptions import HTTPException as StarletteHTTPException
 from starlette.requests import ClientDisconnect
+from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from service.dataplane.errors import (
     CalibrationError,
@@ -150,8 +151,44 @@ def error_body(code: str, message: str) -> dict[str, dict[str, str]]:
     return {"error": {"code": code, "message": message}}
 
 
+def internal_error() -> JSONResponse:
+    return JSONResponse(
+        error_body("internal_error", "internal error; see the service log"), status_code=500
+    )
+
+
+class UnhandledErrorMiddleware:
+    """The last resort for a bug in a route: logged once with its traceback, answered 500, and
+    ended here. (Starlette gives an ``Exception`` handler to its outermost middleware, which
+    re-raises after answering, so the server logged every such bug a second time.)"""
+
+    def __init__(self, app: ASGIApp) -> None:
+        self.app = app
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        if scope["type"] != "http":
+            await self.app(scope, receive, send)
+            return
+        started = False
+
+        async def watch(message: Message) -> None:
+            nonlocal started
+            started = started or message["type"] == "http.response.start"
+            await send(message)
+
+        try:
+            await self.app(scope, receive, watch)
+        except Exception:
+            if started:  # too late to answer: the server logs it and closes the connection
+                raise
+            # A bug, not bad input: never leaked to the client.
+            log.exception("unhandled error on %s %s", scope["method"], scope["path"])
+            await internal_error()(scope, receive, send)
+
+
 def install_error_handlers(app: FastAPI) -> None:
-    """Map every error class to its HTTP response, once for the whole app."""
+    """Map every error class to its HTTP response, once for the whole app. Call it before
+    adding any other middleware: ``UnhandledErrorMiddleware`` must be the innermost."""
 
     @app.exception_handler(ServiceError)
     async def _service_error(_: Request, exc: ServiceError) -> JSONResponse:
@@ -204,9 +241,9 @@ def install_error_handlers(app: FastAPI) -> None:
         )
 
     @app.exception_handler(Exception)
-    async def _unexpected(request: Request, exc: Exception) -> JSONResponse:
-        # Last resort: a bug, not bad input. Logged with the traceback, never leaked.
-        log.exception("unhandled error on %s %s", request.method, request.url.path)
-        return JSONResponse(
-            error_body("internal_error", "internal error; see the service log"), status_code=500
-        )
+    async def _unexpected(_: Request, __: Exception) -> JSONResponse:
+        # Only a middleware's own bug gets here (the routes' are UnhandledErrorMiddleware's):
+        # Starlette's outermost middleware re-raises it after this answer, and the server logs it.
+        return internal_error()
+
+    app.add_middleware(UnhandledErrorMiddleware)  # first added: the innermost middleware
