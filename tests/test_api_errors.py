@@ -147,7 +147,8 @@ def test_urlencoded_form(client) -> None:
     "data",
     [
         {"score_threshold": "high"},
-        {"mc_threshold": "1.5"},
+        {"mc_mask_threshold": "1.5"},
+        {"mc_threshold": "1.5"},  # its deprecated name
         {"depth_scale": "0"},
         {"depth_scale": "nan"},
         {"include_unimodal": "maybe"},

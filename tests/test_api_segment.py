@@ -247,7 +247,7 @@ def test_threshold_fields(make_client, scene_files) -> None:
     client = make_client(safety_policy="mc")
     body = post(
         client,
-        {"score_threshold": "0.9", "mc_threshold": "1.0", "mc_box_threshold": "0"},
+        {"score_threshold": "0.9", "mc_mask_threshold": "1.0", "mc_box_threshold": "0"},
         **scene_files,
     ).json()
     assert body["thresholds"]["score"] == 0.9
@@ -258,6 +258,23 @@ def test_threshold_fields(make_client, scene_files) -> None:
         if o["mc"]["mask"] < 1.0:
             assert "mc_mask_below_threshold" in o["reasons"]
         assert "mc_box_below_threshold" not in o["reasons"]
+
+
+def test_the_deprecated_mc_threshold_still_sets_the_mask_mc_threshold(client, scene_files) -> None:
+    body = post(client, {"mc_threshold": "0.6"}, **scene_files).json()
+    assert body["thresholds"]["mc_mask"] == 0.6
+    r = post(client, {"mc_threshold": "0.6", "mc_mask_threshold": "0.6"}, **scene_files)
+    assert r.status_code == 422 and r.json()["error"]["code"] == "duplicate_field"
+    assert "deprecated name of mc_mask_threshold" in r.json()["error"]["message"]
+
+
+def test_the_openapi_form_lists_every_field_of_the_form(client) -> None:
+    from service.api.forms import DEPRECATED_FIELDS, FILE_FIELDS, VALUE_FIELDS
+
+    op = client.get("/openapi.json").json()["paths"]["/v1/segment"]["post"]
+    props = op["requestBody"]["content"]["multipart/form-data"]["schema"]["properties"]
+    assert set(props) == {*FILE_FIELDS, *VALUE_FIELDS, *DEPRECATED_FIELDS}
+    assert all(props[old]["deprecated"] for old in DEPRECATED_FIELDS)
 
 
 def test_depth_same_aspect_ratio_is_resized(client, scene, scene_files) -> None:

@@ -108,6 +108,16 @@ def test_errors_are_typed_and_carry_the_service_code(service, sample) -> None:
     assert err.value.code == "client_timeout"
 
 
+def test_the_mask_mc_threshold_and_its_deprecated_name(service, sample) -> None:
+    with Client(service, api_key=KEY, timeout=60) as c:
+        assert c.segment(*sample, mc_mask_threshold=0.6).raw["thresholds"]["mc_mask"] == 0.6
+        with pytest.warns(DeprecationWarning, match="use mc_mask_threshold"):
+            old = c.segment(*sample, mc_threshold=0.65)
+        assert old.raw["thresholds"]["mc_mask"] == 0.65
+        with pytest.raises(ValueError, match="deprecated name"):
+            c.segment(*sample, mc_threshold=0.6, mc_mask_threshold=0.6)
+
+
 def test_a_burst_is_retried_after_retry_after(service, sample) -> None:
     """One pipeline and no queue: of three requests at once, two are refused 503 queue_full
     with Retry-After and succeed on a retry."""

@@ -26,13 +26,16 @@ from service.settings import Settings
 FILE_FIELDS: tuple[str, ...] = tuple(m.value for m in MODALITIES)  # "rgb", "depth"
 VALUE_FIELDS = (
     "score_threshold",
-    "mc_threshold",
+    "mc_mask_threshold",
     "mc_box_threshold",
     "depth_scale",
     "include_unimodal",
     "intrinsics",
     "camera_to_robot",
 )
+# Deprecated names still accepted for their field (docs/api.md): the mask-MC threshold was
+# ``mc_threshold`` before it took the name of its setting and of ``thresholds.mc_mask``.
+DEPRECATED_FIELDS = {"mc_threshold": "mc_mask_threshold"}
 _TRUE, _FALSE = {"1", "true", "yes", "on"}, {"0", "false", "no", "off", ""}
 VALUE_MAX_BYTES = 1024  # a number, a flag or a 4x4 matrix; anything longer is not our field
 
@@ -96,7 +99,7 @@ async def parse_segment_form(
                 request.headers,
                 chunks,
                 max_files=len(FILE_FIELDS) + 1,
-                max_fields=len(VALUE_FIELDS) + 1,
+                max_fields=len(VALUE_FIELDS) + len(DEPRECATED_FIELDS) + 1,
                 max_part_size=VALUE_MAX_BYTES,
             )
             form = await parser.parse()
@@ -114,7 +117,7 @@ async def parse_segment_form(
     try:
         items = form.multi_items()
         names = [k for k, _ in items]
-        unknown = sorted(set(names) - set(FILE_FIELDS) - set(VALUE_FIELDS))
+        unknown = sorted(set(names) - {*FILE_FIELDS, *VALUE_FIELDS, *DEPRECATED_FIELDS})
         if unknown:
             raise UnprocessableInputError(
                 f"unknown form field(s) {unknown}; allowed: {[*FILE_FIELDS, *VALUE_FIELDS]}",
@@ -126,6 +129,14 @@ async def parse_segment_form(
                 f"form field(s) {repeated} given more than once", code="duplicate_field"
             )
         values = dict(items)
+        for old, new in DEPRECATED_FIELDS.items():
+            if old in values and new in values:
+                raise UnprocessableInputError(
+                    f"{old} is the deprecated name of {new}: send {new} alone",
+                    code="duplicate_field",
+                )
+            if old in values:
+                values[new] = values.pop(old)
         files: dict[str, bytes | None] = {}
         for name in FILE_FIELDS:
             part = values.get(name)
@@ -168,7 +179,7 @@ async def parse_segment_form(
     params = replace(
         defaults,
         score_threshold=share("score_threshold", defaults.score_threshold),
-        mc_mask_threshold=share("mc_threshold", defaults.mc_mask_threshold),
+        mc_mask_threshold=share("mc_mask_threshold", defaults.mc_mask_threshold),
         mc_box_threshold=share("mc_box_threshold", defaults.mc_box_threshold),
         depth_scale=(
             None if depth_scale is None else _float("depth_scale", depth_scale, 0, 1e3, True)

@@ -12,6 +12,7 @@ from __future__ import annotations
 import email.utils
 import json
 import time
+import warnings
 from collections.abc import Callable, Mapping, Sequence
 from datetime import UTC, datetime
 from typing import Any
@@ -93,17 +94,26 @@ class Client:
         intrinsics: Intrinsics | None = None,
         camera_to_robot: Matrix | None = None,
         score_threshold: float | None = None,
-        mc_threshold: float | None = None,
+        mc_mask_threshold: float | None = None,
         mc_box_threshold: float | None = None,
         depth_scale: float | None = None,
         include_unimodal: bool = False,
         request_id: str | None = None,
+        mc_threshold: float | None = None,
     ) -> SegmentResult:
         """``POST /v1/segment``: every object with its mask (numpy), verdict and 3D, and the
         pick order. ``intrinsics``: ``{"fx", "fy", "cx", "cy"}`` in pixels of the uploaded
-        image (or four numbers); without them the service's default, if any, is used."""
+        image (or four numbers); without them the service's default, if any, is used.
+        ``mc_threshold`` is the deprecated name of ``mc_mask_threshold``."""
+        if mc_threshold is not None:
+            if mc_mask_threshold is not None:
+                raise ValueError("mc_threshold is the deprecated name of mc_mask_threshold")
+            warnings.warn(
+                "mc_threshold is deprecated: use mc_mask_threshold", DeprecationWarning, 2
+            )
+            mc_mask_threshold = mc_threshold
         files, data = self._form(
-            rgb, depth, intrinsics, camera_to_robot, score_threshold, mc_threshold,
+            rgb, depth, intrinsics, camera_to_robot, score_threshold, mc_mask_threshold,
             mc_box_threshold, depth_scale, include_unimodal,
         )  # fmt: skip
         response = self._request("POST", "/v1/segment", files, data, request_id)
@@ -144,7 +154,7 @@ class Client:
         intrinsics: Intrinsics | None,
         camera_to_robot: Matrix | None,
         score_threshold: float | None,
-        mc_threshold: float | None,
+        mc_mask_threshold: float | None,
         mc_box_threshold: float | None,
         depth_scale: float | None,
         include_unimodal: bool,
@@ -167,7 +177,7 @@ class Client:
             )
         for name, value in (
             ("score_threshold", score_threshold),
-            ("mc_threshold", mc_threshold),
+            ("mc_mask_threshold", mc_mask_threshold),
             ("mc_box_threshold", mc_box_threshold),
             ("depth_scale", depth_scale),
         ):

@@ -36,11 +36,18 @@ _FORM: dict[str, Any] = {
                             "TIFF (m); single channel",
                         },
                         "score_threshold": {"type": "number", "minimum": 0, "maximum": 1},
-                        "mc_threshold": {
+                        "mc_mask_threshold": {
                             "type": "number",
                             "minimum": 0,
                             "maximum": 1,
                             "description": "mask MC below this: not pick-safe",
+                        },
+                        "mc_threshold": {
+                            "type": "number",
+                            "minimum": 0,
+                            "maximum": 1,
+                            "deprecated": True,
+                            "description": "the old name of mc_mask_threshold (not both)",
                         },
                         "mc_box_threshold": {"type": "number", "minimum": 0, "maximum": 1},
                         "depth_scale": {
