@@ -10,6 +10,8 @@ Objects not picked are tagged with their id, and a legend in the emptiest corner
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import cv2
 import numpy as np
 
@@ -20,6 +22,7 @@ from service.perception.calibration import Intrinsics, project
 from service.perception.geometry import PickPoint
 
 Colour = tuple[int, int, int]  # RGB
+Line = tuple[str, Colour | None]  # a legend line and its swatch (None: none)
 VERDICT_COLOUR: dict[Verdict, Colour] = {
     "safe": (40, 180, 80),
     "unsafe": (230, 50, 50),
@@ -29,6 +32,7 @@ FILL_ALPHA = 0.42
 NORMAL_ARROW_M = 0.04  # drawn length of the surface normal
 FONT = cv2.FONT_HERSHEY_SIMPLEX
 DARK, WHITE = (20, 24, 30), (255, 255, 255)
+LEGEND_MAX_SHARE = 0.10  # of the overlay's area: the legend must not hide the scene it explains
 
 
 def reason_text(o: ObjectResult, result: SegmentResult) -> str:
@@ -123,32 +127,92 @@ def _legend_corner(cover: np.ndarray, w: int, h: int) -> tuple[int, int]:
     return min(corners, key=lambda c: int(cover[c[1] : c[1] + h, c[0] : c[0] + w].sum()))
 
 
+def _picked(o: ObjectResult, result: SegmentResult, rank: dict[int, int]) -> PickPoint | None:
+    """``o``'s pick point when it is drawn with its rank (in the pick order, with 3D)."""
+    pick = o.geometry.pick if o.geometry is not None else None
+    return pick if o.id in rank and result.calibration is not None else None
+
+
+def legend_lines(result: SegmentResult) -> list[Line]:
+    """What the legend says, most important first: the mode and how many objects are to be
+    picked, then why each other object is not (one line per reason, its verdict's colour)."""
+    rank = {obj_id: k + 1 for k, obj_id in enumerate(result.pick_order)}
+    groups: dict[tuple[str, Verdict], list[int]] = {}
+    for o in result.objects:
+        if _picked(o, result, rank) is None:
+            groups.setdefault((reason_text(o, result), o.verdict), []).append(o.id)
+    lines: list[Line] = [(f"{result.mode.value}: {len(result.pick_order)} to pick", None)]
+    for (why, verdict), ids in groups.items():  # one line per reason (degraded: one for all)
+        shown = ",".join(map(str, ids[:6])) + ("..." if len(ids) > 6 else "")
+        lines.append((f"{shown} {why}", VERDICT_COLOUR[verdict]))
+    return lines
+
+
+@dataclass(frozen=True)
+class LegendLayout:
+    """The legend as drawn: its lines (elided, the rest summed up) and its box in pixels."""
+
+    lines: list[Line]
+    width: int
+    height: int
+    line_h: int
+    swatch: int
+    pad: int
+
+
+def legend_layout(
+    lines: list[Line], out_w: int, out_h: int, scale: float, thick: int
+) -> LegendLayout:
+    """As many of ``lines`` as fit in ``LEGEND_MAX_SHARE`` of a ``out_w`` x ``out_h`` overlay,
+    the first always kept and the rest summed up in a last ``+N more`` line, each elided to
+    half the overlay's width. Nothing when not even two lines fit (a thumbnail)."""
+    text_h = cv2.getTextSize("0", FONT, scale, thick)[0][1]
+    line_h, pad = text_h + 4 * thick, 2 * thick
+    swatch = line_h - 3 * thick
+    room = out_w // 2 - swatch - 3 * pad  # for the text
+
+    def text_w(text: str) -> int:
+        return cv2.getTextSize(text, FONT, scale, thick)[0][0]
+
+    def elided(text: str) -> str:
+        if text_w(text) <= room:
+            return text
+        while len(text) > 1 and text_w(text + "..") > room:
+            text = text[:-1]
+        return text.rstrip(" ,") + ".."
+
+    lines = [(elided(text), colour) for text, colour in lines]
+    budget = LEGEND_MAX_SHARE * out_w * out_h
+    for n in range(len(lines), 1, -1):
+        more = len(lines) - n + 1
+        kept = lines if more == 1 else [*lines[: n - 1], (f"+{more} more", None)]
+        w = max(text_w(text) for text, _ in kept) + swatch + 3 * pad
+        h = line_h * len(kept) + 2 * pad
+        if w * h <= budget:
+            return LegendLayout(kept, w, h, line_h, swatch, pad)
+    return LegendLayout([], 0, 0, line_h, swatch, pad)
+
+
 def _legend(
-    img: np.ndarray,
-    cover: np.ndarray,
-    lines: list[tuple[str, Colour | None]],  # None: no swatch
-    scale: float,
-    thick: int,
+    img: np.ndarray, cover: np.ndarray, layout: LegendLayout, scale: float, thick: int
 ) -> None:
-    """Lines of (text, colour swatch) in a translucent dark box."""
-    if not lines:
+    """The layout's lines, each with its colour swatch, in a translucent dark box."""
+    if not layout.lines:
         return
-    sizes = [cv2.getTextSize(t, FONT, scale, thick)[0] for t, _ in lines]
-    line_h = max(s[1] for s in sizes) + 5 * thick
-    sw = line_h - 4 * thick
-    w = min(img.shape[1] - 8, max(s[0] for s in sizes) + sw + 12 * thick)
-    h = min(img.shape[0] - 8, line_h * len(lines) + 6 * thick)
-    x, y = _legend_corner(cover, w, h)
-    box = img[y : y + h, x : x + w]
+    x, y = _legend_corner(cover, layout.width, layout.height)
+    box = img[y : y + layout.height, x : x + layout.width]
     box[:] = (0.35 * box + 0.65 * np.array(DARK)).astype(np.uint8)
-    for i, (text, colour) in enumerate(lines):
-        base = y + 3 * thick + line_h * (i + 1) - 4 * thick
-        if base > y + h:
-            break
+    text_x = x + 2 * layout.pad + layout.swatch
+    for i, (text, colour) in enumerate(layout.lines):
+        top = y + layout.pad + i * layout.line_h
         if colour is not None:
-            top = base - sw + thick
-            cv2.rectangle(img, (x + 4 * thick, top), (x + 4 * thick + sw, top + sw), colour, -1)
-        cv2.putText(img, text, (x + sw + 8 * thick, base), FONT, scale, WHITE, thick, cv2.LINE_AA)
+            s_top = top + (layout.line_h - layout.swatch) // 2
+            s_x = x + layout.pad
+            cv2.rectangle(
+                img, (s_x, s_top), (s_x + layout.swatch - 1, s_top + layout.swatch - 1), colour, -1
+            )
+        base = top + (layout.line_h + cv2.getTextSize(text, FONT, scale, thick)[0][1]) // 2
+        cv2.putText(img, text, (text_x, base), FONT, scale, WHITE, thick, cv2.LINE_AA)
 
 
 def render_verdicts(result: SegmentResult, max_side: int | None = None) -> bytes:
@@ -177,32 +241,16 @@ def render_verdicts(result: SegmentResult, max_side: int | None = None) -> bytes
 
     rank = {obj_id: k + 1 for k, obj_id in enumerate(result.pick_order)}
     intr = result.calibration.intrinsics if result.calibration is not None else None
-    lines: list[tuple[str, Colour | None]] = []
-    groups: dict[tuple[str, Verdict], list[int]] = {}
     for o, (crop, x0, y0) in zip(result.objects, crops, strict=True):
-        pick = o.geometry.pick if o.geometry is not None else None
-        if o.id in rank and pick is not None and intr is not None:
+        pick = _picked(o, result, rank)
+        if pick is not None and intr is not None:
             _draw_pick(img, pick, intr, (sx, sy), str(rank[o.id]), scale, thin)
-            continue
-        if crop.size:  # the id at the mask's centre of mass, tied to the object
+        elif crop.size:  # the id at the mask's centre of mass, tied to the object
             ys, xs = np.nonzero(crop)
             org = (x0 + int(xs.mean()) - 4 * thin, y0 + int(ys.mean()) + 4 * thin)
             _text(img, f"{'X' if not o.pick_safe else ''}{o.id}", org, scale, WHITE, thin)
-        why = reason_text(o, result)
-        group = groups.setdefault((why, o.verdict), [])
-        group.append(o.id)
-    for (why, verdict), ids in groups.items():  # one line per reason (degraded: one for all)
-        shown = ",".join(map(str, ids[:6])) + ("..." if len(ids) > 6 else "")
-        lines.append((f"{shown} {why}", VERDICT_COLOUR[verdict]))
-
-    counts = {v: sum(o.verdict == v for o in result.objects) for v in VERDICT_COLOUR}
-    n_pick = len(result.pick_order)
-    head = [(f"{result.mode.value}: {n_pick} to pick" + (", 1 first" if n_pick else ""), None)]
-    key = [(f"{v} {counts[v]}", VERDICT_COLOUR[v]) for v in VERDICT_COLOUR if counts[v]]
-    room = max(1, int(0.5 * out_h) // (12 * thin + 4) - len(head) - len(key))
-    if len(lines) > room:
-        lines = [*lines[: room - 1], (f"+{len(lines) - room + 1} more: see the objects", None)]
-    _legend(img, cover, head + key + lines, 0.9 * scale, thin)
+    size = 0.9 * scale  # the legend's text
+    _legend(img, cover, legend_layout(legend_lines(result), out_w, out_h, size, thin), size, thin)
     ok, png = cv2.imencode(".png", cv2.cvtColor(img, cv2.COLOR_RGB2BGR))
     if not ok:  # pragma: no cover - OpenCV always encodes uint8 RGB
         raise RuntimeError("PNG encoding failed")
