@@ -1,7 +1,10 @@
 """A pick loop as a cell's control software would run it, through the typed client.
 
+    python examples/pick_loop.py                                  # the sample scene in the repo
     python examples/pick_loop.py --url http://127.0.0.1:8000 --data data/test-3d --scenes 5
-    python examples/pick_loop.py --data tests/data/sample        # the sample scene in the repo
+
+``data/test-3d`` is the simulated split of the 3D check (docs/api.md), made with the ``train``
+extra: ``mmrnet sim --out data/test-3d --split test --scenes 60 --seed 1``.
 
 For each scene of a dataset in the ``mmrnet sim`` layout (``annotations.json`` with each image's
 ``intrinsics``, ``rgb/``, ``depth/``; the camera-to-world transform of the image, when recorded,
@@ -59,7 +62,14 @@ def main() -> int:
     ap.add_argument("--scenes", type=int, default=3)
     args = ap.parse_args()
 
-    data = json.loads((args.data / "annotations.json").read_text())
+    index = args.data / "annotations.json"
+    if not index.is_file():  # a fresh clone has no data/: say how to make it
+        ap.error(
+            f"{index} not found: --data takes a dataset in the mmrnet sim layout, e.g. "
+            f"tests/data/sample, or one made with `mmrnet sim --out {args.data} --split test "
+            "--scenes 60 --seed 1`"
+        )
+    data = json.loads(index.read_text())
     with Client(args.url, api_key=args.api_key, timeout=30, max_retries=5) as mmrnet:
         for image in data["images"][: args.scenes]:
             rgb, depth = args.data / image["file_name"], args.data / image["depth_file_name"]

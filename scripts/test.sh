@@ -9,8 +9,9 @@ if [ ! -x "$VENV/bin/python" ]; then
   python3 -m venv "$VENV"
 fi
 "$VENV/bin/python" -m pip install -q --upgrade pip
-# torch/torchvision are pinned in the `train` extra; the serving runtime never needs them.
-"$VENV/bin/python" -m pip install -q -e ".[train,dev,tracing]"
+# torch/torchvision are pinned in the `train` extra; the serving runtime never needs them. The
+# typed client is its own package (README's Python example, examples/, tests/test_client.py).
+"$VENV/bin/python" -m pip install -q -e ".[train,dev,tracing]" -e ./client
 
 # System tools for the operations tests: promtool + Prometheus, Chromium for the dashboard test.
 need_apt=()
