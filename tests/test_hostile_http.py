@@ -18,7 +18,7 @@ import uuid
 from collections.abc import Callable, Iterator
 from concurrent.futures import ThreadPoolExecutor
 from contextlib import contextmanager
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -380,8 +380,8 @@ def test_result_of_a_gone_client_is_not_stored(live: Live, sample_files) -> None
     interrupted) but its result is not stored in the request window."""
     rid = f"left-{uuid.uuid4().hex[:8]}"
     body = multipart(sample_files)
-    limiter, real = live.state.limiter, live.state.model
-    live.state.model = PaddedModel(real, 1.0)
+    limiter, real = live.state.limiter, live.state.served
+    live.state.served = replace(real, model=PaddedModel(real.model, 1.0))
     try:
         before = live.metrics()
         with socket.create_connection(("127.0.0.1", live.port), timeout=5) as sock:
@@ -397,7 +397,7 @@ def test_result_of_a_gone_client_is_not_stored(live: Live, sample_files) -> None
             3,
         )
     finally:
-        live.state.model = real
+        live.state.served = real
     assert httpx.get(f"{live.url}/v1/requests/{rid}", timeout=5).status_code == 404
 
 
@@ -445,7 +445,7 @@ def test_overload_answers_503_at_once_not_504(model_path: Path, sample_files) ->
         model_path, max_concurrency=1, max_queue=8, request_timeout_s=2.0, shutdown_grace_s=1.0
     )
     with loopback_server(settings) as s:
-        s.state.model = PaddedModel(s.state.model, 0.3)
+        s.state.served = replace(s.state.served, model=PaddedModel(s.state.served.model, 0.3))
         stop = time.monotonic() + 3.0
 
         def client(_: int) -> list[tuple[int, str, float]]:

@@ -8,8 +8,7 @@ from typing import Annotated
 from fastapi import Depends, Request
 
 from service.api.errors import NotReadyError, UnauthorizedError
-from service.api.state import AppState
-from service.dataplane.model import SegmentationModel
+from service.api.state import AppState, ServedModel
 from service.settings import Settings
 
 
@@ -27,17 +26,26 @@ def get_settings(state: StateDep) -> Settings:
 SettingsDep = Annotated[Settings, Depends(get_settings)]
 
 
-def require_model(state: StateDep) -> SegmentationModel:
-    """The loaded, warmed model, or 503 ``model_not_ready``."""
-    if not state.ready or state.model is None:
+def require_model(state: StateDep) -> ServedModel:
+    """The served model (loaded, checked, warmed), or 503 ``model_not_ready``: with
+    ``Retry-After`` while a load runs (its expected remaining time), without it when the last
+    load failed (nothing changes until a reload)."""
+    served = state.served
+    if served is not None and not state.stopping:
+        return served
+    clock = state.loading
+    if clock is not None:
+        retry = clock.retry_after_s()
         raise NotReadyError(
-            "model not ready: " + (state.load_error or "still loading"),
-            headers={"Retry-After": "5"},
+            f"model not ready: loading {state.settings.model_path}, about {retry} s left",
+            headers={"Retry-After": str(retry)},
         )
-    return state.model
+    if state.stopping:
+        raise NotReadyError("model not ready: shutting down")
+    raise NotReadyError("model not ready: " + (state.load_error or "not loaded yet"))
 
 
-ModelDep = Annotated[SegmentationModel, Depends(require_model)]
+ModelDep = Annotated[ServedModel, Depends(require_model)]
 
 
 def require_api_key(request: Request, settings: SettingsDep) -> None:

@@ -89,6 +89,19 @@ class NotReadyError(ServiceError):
     code = "model_not_ready"
 
 
+class ModelReloadError(ServiceError):
+    """A reload found a model it cannot serve (unloadable, failed its sha256, card, risk or
+    settings checks, or its warm-up); the model serving keeps serving."""
+
+    code = "model_reload_failed"
+
+
+class ReloadInProgressError(ServiceError):
+    """Another reload is loading a model: one at a time."""
+
+    code = "model_reload_in_progress"
+
+
 class RequestTimeoutError(ServiceError):
     """The request ran past the per-request time limit."""
 
@@ -128,6 +141,8 @@ HTTP_STATUS: dict[type[Exception], int] = {
     UnprocessableInputError: 422,
     OverloadedError: 503,
     NotReadyError: 503,
+    ModelReloadError: 422,
+    ReloadInProgressError: 409,
     RequestTimeoutError: 504,
     UploadTimeoutError: 408,
     ClientGoneError: 499,

@@ -91,8 +91,10 @@ async def handle_segment(
     answered 499 (metrics only), its queued job is dropped and a finished one not stored.
     Returns the result, the rendered payload and the request's wall time in seconds.
     """
-    model = state.model
-    assert model is not None  # routes depend on require_model
+    # Read once: a reload swaps state.served, and this request finishes on the one it began.
+    served = state.served
+    assert served is not None  # routes depend on require_model
+    model = served.model
     settings = state.settings
     loop = asyncio.get_running_loop()
     t0 = time.perf_counter()
@@ -110,7 +112,7 @@ async def handle_segment(
         deadline = loop.time() + settings.request_timeout_s
         gone = asyncio.ensure_future(_disconnected(request))
         job = partial(
-            _job, render, model, settings, form.params, form.rgb, form.depth, rid, state.risk
+            _job, render, model, settings, form.params, form.rgb, form.depth, rid, served.risk
         )
         try:
             result, payload = await state.limiter.run(job, deadline, gone)

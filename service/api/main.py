@@ -1,7 +1,9 @@
-"""The FastAPI app: built by ``create_app``; the lifespan loads and warms the model once.
+"""The FastAPI app: built by ``create_app``; the lifespan loads and warms the model, and
+installs the SIGHUP reload (service/api/reload.py).
 
 A missing or corrupt model does not stop the process: it logs the reason loudly, ``/healthz``
-stays live and ``/readyz`` answers 503 for good, so an orchestrator never routes traffic to it.
+stays live and ``/readyz`` answers 503 until a reload loads a good model, so an orchestrator
+never routes traffic to it.
 """
 
 from __future__ import annotations
@@ -26,6 +28,7 @@ from service.api.limiter import Limiter
 from service.api.metrics import CaptureMetrics, Metrics
 from service.api.overlays import OverlayCache
 from service.api.protocol import ConnectionLimitMiddleware, HeadSizeMiddleware
+from service.api.reload import SighupReload, load
 from service.api.routes import dashboard, docs, health, metrics, model, requests, segment
 from service.api.state import AppState
 from service.api.tracing import TELEMETRY_OFF, TraceIdMiddleware, Tracing
@@ -33,13 +36,7 @@ from service.api.uploads import UploadBudget
 from service.dataplane.capture import Capture, CaptureConfig
 from service.dataplane.capture_store import CaptureDirError
 from service.dataplane.window import RequestWindow
-from service.inference.provenance import (
-    check_preprocessing_settings,
-    file_sha256,
-    load_card,
-    load_risk_model,
-)
-from service.inference.session import ModelLoadError, OnnxModel
+from service.inference.session import ModelLoadError
 from service.settings import Settings, get_settings
 
 if TYPE_CHECKING:
@@ -47,35 +44,6 @@ if TYPE_CHECKING:
 
 log = logging.getLogger("mmrnet.api")
 _REQUEST_ID = re.compile(r"^[A-Za-z0-9._-]{1,64}$")
-
-
-def load_model(settings: Settings) -> OnnxModel:
-    """Load the ONNX model, check the settings against its preprocessing, and warm it up
-    (first runs allocate and pick kernels)."""
-    t0 = time.perf_counter()
-    m = OnnxModel(
-        settings.model_path,
-        intra_op_threads=settings.intra_op_threads,
-        inter_op_threads=settings.inter_op_threads,
-        providers=settings.providers,
-    )
-    check_preprocessing_settings(settings, m.info.preprocessing)
-    try:
-        m.warmup(settings.warmup_runs)
-    except Exception as exc:  # a model that loads but cannot run is as bad as a missing one
-        raise ModelLoadError(f"model {settings.model_path} failed its warm-up run: {exc}") from exc
-    log.info(
-        "model %s %s (%s) loaded from %s and warmed in %.2f s; input %dx%d; %d intra-op threads",
-        m.info.name,
-        m.info.version,
-        m.info.variant,
-        m.info.path,
-        time.perf_counter() - t0,
-        m.info.input_width,
-        m.info.input_height,
-        settings.intra_op_threads,
-    )
-    return m
 
 
 def start_capture(state: AppState) -> Capture | None:
@@ -100,21 +68,22 @@ async def lifespan(app: FastAPI) -> AsyncIterator[None]:
     opencv_threads = cv2.getNumThreads()  # process-wide: restored when the app stops
     cv2.setNumThreads(state.settings.opencv_threads)
     try:
-        state.model = await asyncio.to_thread(load_model, state.settings)
-        sha = await asyncio.to_thread(file_sha256, state.settings.model_path)
-        state.card = load_card(state.settings.model_path, sha)
-        state.risk = await asyncio.to_thread(load_risk_model, state.settings, sha)
-        info = state.model.info
-        state.metrics.model_info.labels(info.name, info.version, info.variant).set(1)
-        state.ready = True
+        async with state.reload_lock:
+            await load(state)
     except ModelLoadError as exc:
-        state.load_error = str(exc)
-        log.error("MODEL NOT LOADED, service will never be ready: %s", exc)
+        log.error(
+            "MODEL NOT LOADED, service not ready until a reload loads a model "
+            "(POST /v1/model/reload or SIGHUP): %s",
+            exc,
+        )
     state.capture = await asyncio.to_thread(start_capture, state)
+    sighup = SighupReload(state)
+    sighup.install()
     try:
         yield
     finally:
-        state.ready = False
+        state.stopping = True
+        await sighup.uninstall()  # the default SIGHUP again; a reload it started has ended
         if state.capture is not None:  # after uvicorn's drain: writes what is queued
             await asyncio.to_thread(state.capture.stop, state.settings.shutdown_grace_s)
         # uvicorn has already drained in-flight requests; this joins the inference threads.

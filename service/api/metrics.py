@@ -23,6 +23,7 @@ from prometheus_client.multiprocess import MultiProcessCollector
 from service.contract import Condition, Modality
 from service.dataplane.result import SegmentResult
 from service.dataplane.safety import primary_reason
+from service.inference.session import ModelInfo
 from service.perception.sensor_health import Health
 
 LATENCY_BUCKETS = (0.005, 0.01, 0.025, 0.05, 0.1, 0.15, 0.2, 0.3, 0.5, 0.75, 1.0, 2.0, 5.0, 10.0)
@@ -141,6 +142,12 @@ class Metrics:
             registry=reg,
             multiprocess_mode="liveall",
         )
+        self.model_reloads = Counter(
+            p + "model_reloads",
+            "Model reloads (POST /v1/model/reload, SIGHUP) by outcome",
+            ["outcome"],
+            registry=reg,
+        )
 
         # Optional capture of requests for labelling (service/dataplane/capture.py).
         self.captured = Counter(
@@ -165,6 +172,17 @@ class Metrics:
             MultiProcessCollector(reg)
             return generate_latest(reg), CONTENT_TYPE_LATEST
         return generate_latest(self.registry), CONTENT_TYPE_LATEST
+
+    def model_served(self, info: ModelInfo, previous: ModelInfo | None = None) -> None:
+        """``model_info`` names the model now serving, ``previous`` no longer: its series is
+        set to 0, then removed (in multiprocess mode its file keeps the 0)."""
+        labels = (info.name, info.version, info.variant)
+        if previous is not None:
+            old = (previous.name, previous.version, previous.variant)
+            if old != labels:
+                self.model_info.labels(*old).set(0)
+                self.model_info.remove(*old)
+        self.model_info.labels(*labels).set(1)
 
     def observe_unavailable(self, health: Mapping[Modality, Health]) -> None:
         """Count each modality that is missing or failed its checks, by reason."""

@@ -5,7 +5,7 @@ from __future__ import annotations
 
 from collections.abc import Mapping
 from datetime import UTC, datetime
-from typing import Any, Self
+from typing import TYPE_CHECKING, Any, Self
 
 import numpy as np
 from pydantic import BaseModel
@@ -17,11 +17,14 @@ from service.dataplane.result import ObjectResult, SegmentParams, SegmentResult,
 from service.dataplane.safety import DegradedPolicy, PickPolicy, SafetyPolicy
 from service.dataplane.segment import pick_policy
 from service.dataplane.window import WindowEntry
+from service.inference.provenance import card_summary
 from service.inference.session import ModelInfo
 from service.perception.consistency import MCScores
-from service.perception.risk import RiskModel
 from service.perception.sensor_health import Health, Status
 from service.settings import Settings
+
+if TYPE_CHECKING:  # state -> tracing -> schemas: imported for the annotations only
+    from service.api.state import ServedModel
 
 
 def timings_ms(timings: Mapping[str, float], total_s: float) -> dict[str, float]:
@@ -251,11 +254,36 @@ def _to_robot(r: SegmentResult) -> np.ndarray | None:
     return r.calibration.camera_to_robot if r.calibration is not None else None
 
 
+class ServedModelRef(ModelRef):
+    sha256: str  # of the model file
+
+    @classmethod
+    def of_served(cls, served: ServedModel) -> Self:
+        return cls(**ModelRef.of(served.info).model_dump(), sha256=served.sha256)
+
+
+class ReloadResponse(BaseModel):
+    """The body of ``POST /v1/model/reload``."""
+
+    model: ServedModelRef  # serving now
+    previous: ServedModelRef | None  # served before (null: no model had loaded)
+    load_s: float  # the new model's load, checks and warm-up
+
+    @classmethod
+    def of(cls, new: ServedModel, old: ServedModel | None) -> Self:
+        return cls(
+            model=ServedModelRef.of_served(new),
+            previous=ServedModelRef.of_served(old) if old is not None else None,
+            load_s=round(new.load_s, 3),
+        )
+
+
 class ModelResponse(BaseModel):
     name: str
     version: str
     variant: str
     precision: str
+    sha256: str  # of the file loaded; a reload changes it
     path: str
     input_height: int
     input_width: int
@@ -266,26 +294,21 @@ class ModelResponse(BaseModel):
     preprocessing: dict[str, Any]
     thresholds: Thresholds
     ready: bool
-    # From the model card (checked against the file at start-up): mask AP per split and
+    # From the model card (checked against the file when it was loaded): mask AP per split and
     # condition, and what the pick risk's operating point flags; null without a card.
     card: dict[str, Any] | None = None
 
     @classmethod
-    def of(
-        cls,
-        info: ModelInfo,
-        s: Settings,
-        ready: bool,
-        risk: RiskModel | None,
-        card: dict[str, Any] | None = None,
-    ) -> Self:
+    def of(cls, served: ServedModel, s: Settings, ready: bool) -> Self:
         """What is loaded, the default thresholds in force and the card's figures."""
+        info = served.info
         defaults = SegmentParams.defaults(s, info.score_threshold)
         return cls(
             name=info.name,
             version=info.version,
             variant=info.variant,
             precision=info.precision,
+            sha256=served.sha256,
             path=info.path,
             input_height=info.input_height,
             input_width=info.input_width,
@@ -293,9 +316,9 @@ class ModelResponse(BaseModel):
             inputs=info.inputs,
             outputs=info.outputs,
             preprocessing=info.preprocessing.to_dict(),
-            thresholds=Thresholds.of(defaults, pick_policy(defaults, s, risk)),
+            thresholds=Thresholds.of(defaults, pick_policy(defaults, s, served.risk)),
             ready=ready,
-            card=card,
+            card=card_summary(served.card),
         )
 
 

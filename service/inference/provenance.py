@@ -4,8 +4,8 @@ and the settings that restate the model's preprocessing.
 Card and risk model name the model file they describe by sha256. A card or risk model of
 another file would make the service report figures, or apply an operating point, that were
 measured on a different model; a preprocessing setting that contradicts the model's metadata
-would feed it inputs it was not trained on. Each refuses the start (the service stays live and
-never ready).
+would feed it inputs it was not trained on. Each refuses the model: at start-up the service
+stays live and not ready; on a reload the model serving keeps serving (service/api/reload.py).
 """
 
 from __future__ import annotations
@@ -27,6 +27,14 @@ log = logging.getLogger("mmrnet.inference")
 
 def file_sha256(path: Path) -> str:
     return hashlib.sha256(path.read_bytes()).hexdigest()
+
+
+def model_sha256(path: Path) -> str:
+    """``file_sha256`` of the model file to serve; ``ModelLoadError`` when it cannot be read."""
+    try:
+        return file_sha256(path)
+    except OSError as exc:
+        raise ModelLoadError(f"cannot read model file {path}: {exc}") from exc
 
 
 def check_preprocessing_settings(settings: Settings, preprocessing: PreprocessParams) -> None:

@@ -136,6 +136,7 @@ async def segment_overlay(
         # The id in the request window (the client's X-Request-Id unless another request
         # already holds it), for GET /v1/requests/{id}.
         "X-MMRNet-Request-Id": result.request_id,
+        "X-MMRNet-Model-Version": result.model.version,  # of the model that answered
         "X-MMRNet-Mode": result.mode.value,
         "X-MMRNet-Objects": str(len(result.objects)),
         "X-MMRNet-Unsafe": str(result.n_unsafe),
