@@ -12,13 +12,20 @@ from __future__ import annotations
 import json
 import random
 import time
+from collections.abc import Iterator
 from dataclasses import asdict, replace
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import torch
-from torch.utils.data import DataLoader, DistributedSampler, RandomSampler
+from torch.utils.data import (
+    ConcatDataset,
+    DataLoader,
+    DistributedSampler,
+    RandomSampler,
+    WeightedRandomSampler,
+)
 
 from model_export.card import dataset_info, hardware_description
 from model_export.conditions import by_condition
@@ -74,6 +81,31 @@ def collate(
 def batch_presence(condition: Condition, depth_usable: torch.Tensor) -> torch.Tensor:
     """The ``presence`` input [B, 2] of a batch drawn under ``condition``."""
     return torch.tensor([training_presence(condition, bool(u)) for u in depth_usable])
+
+
+class ChunkedWeightedSampler(WeightedRandomSampler):
+    """``WeightedRandomSampler`` with replacement whose draws are made a chunk at a time: its
+    own ``__iter__`` draws all ``num_samples`` at once (8 GB for the 10**9 of an endless run)."""
+
+    CHUNK = 4096
+
+    def __iter__(self) -> Iterator[int]:
+        left = self.num_samples
+        while left > 0:
+            n = min(self.CHUNK, left)
+            yield from torch.multinomial(self.weights, n, True, generator=self.generator).tolist()
+            left -= n
+
+
+def replay_mix(
+    data: torch.utils.data.Dataset, replay: torch.utils.data.Dataset, fraction: float
+) -> tuple[torch.utils.data.Dataset, WeightedRandomSampler]:
+    """``data`` and ``replay`` as one dataset, and an endless sampler that draws a ``replay``
+    scene with probability ``fraction`` (each set's scenes uniformly within it)."""
+    n, m = len(data), len(replay)
+    weights = torch.cat([torch.full((n,), (1 - fraction) / n), torch.full((m,), fraction / m)])
+    sampler = ChunkedWeightedSampler(weights.double(), num_samples=10**9, replacement=True)
+    return ConcatDataset([data, replay]), sampler
 
 
 class AugmentedView(torch.utils.data.Dataset):
@@ -193,11 +225,16 @@ class Trainer:
         s, sch = self.s, self.s.schedule
         short_side = min(s.size) if self.config.dynamic_input else None
         data = AugmentedView(s.data, s.size, s.seed + self.step, s.limit, short_side)
-        sampler = (
-            DistributedSampler(data, seed=s.seed + self.step)
-            if self.world.distributed
-            else RandomSampler(data, replacement=True, num_samples=10**9)
-        )
+        if s.replay is not None and self.world.distributed:
+            raise ValueError("--replay is not supported under torchrun yet")
+        if self.world.distributed:
+            sampler = DistributedSampler(data, seed=s.seed + self.step)
+        elif s.replay is not None:
+            # A fine-tune replays the scenes the model was trained on, so it does not forget.
+            replay = AugmentedView(s.replay, s.size, s.seed + self.step + 1, None, short_side)
+            data, sampler = replay_mix(data, replay, s.replay_fraction)
+        else:
+            sampler = RandomSampler(data, replacement=True, num_samples=10**9)
         loader = DataLoader(
             data,
             batch_size=sch.batch_size,
@@ -362,6 +399,11 @@ class Trainer:
             "data_seed": data.get("seed"),
             "data_generator": data.get("generator"),
             "train_scenes": data.get("num_scenes"),
+            "replay": (
+                {"data": str(self.s.replay), "fraction": self.s.replay_fraction}
+                if self.s.replay
+                else None
+            ),
             "steps": self.step - self.segment_start_step,
             "batch_size": self.s.schedule.batch_size,
             "peak_lr": self.s.schedule.lr,

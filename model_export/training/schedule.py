@@ -31,6 +31,9 @@ PROFILES = {
     # model's segments; the CPU model decides, see model_export/machine.py).
     "cpu": Profile(8000, 2, 3e-4, 300, 1000, 40, 100, 1),
     "gpu": Profile(30000, 8, 6e-4, 1000, 2000, 100, 500, 6),
+    # A warm-started model on a cell's few hundred labelled frames (docs/cell.md): short, at a
+    # tenth of the cpu profile's rate, validated often on the cell's held-out frames.
+    "finetune": Profile(800, 2, 1e-4, 50, 100, 50, 100, 1),
     # A few iterations on tiny scenes: what CI runs.
     "tiny": Profile(6, 2, 3e-4, 2, 3, 2, 3, 0),
 }
@@ -61,11 +64,14 @@ class TrainSettings:
     init_from: Path | None = None
     ema_decay: float = EMA_DECAY
     trunk: str = TRUNK
+    replay: Path | None = None  # scenes mixed in (fine-tuning: what the model already knew)
+    replay_fraction: float = 0.5
 
     def record(self) -> dict[str, Any]:
         """Flat, JSON-ready settings (schedule fields at top level) for run.json and checkpoints."""
         fields = {k: v for k, v in asdict(self).items() if k != "schedule"}
         fields["init_from"] = str(self.init_from) if self.init_from else None
+        fields["replay"] = str(self.replay) if self.replay else None
         fields.update(asdict(self.schedule))
         return {k: str(v) if isinstance(v, Path) else v for k, v in fields.items()}
 
@@ -92,6 +98,8 @@ def train_settings(
     init_from: Path | None = None,
     ema_decay: float = EMA_DECAY,
     trunk: str = TRUNK,
+    replay: Path | None = None,
+    replay_fraction: float = 0.5,
 ) -> TrainSettings:
     """Settings on ``profile``'s schedule, its steps, batch size and peak rate overridden where
     given (warm-up then at most a tenth of the steps). ``command``: the ``mmrnet train``
@@ -124,6 +132,8 @@ def train_settings(
         init_from=init_from,
         ema_decay=ema_decay,
         trunk=trunk,
+        replay=replay,
+        replay_fraction=replay_fraction,
     )
 
 

@@ -1,0 +1,45 @@
+"""Fine-tuning on a cell's frames: a warm start that replays the scenes the model knew."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+torch = pytest.importorskip("torch")
+
+from model_export.training.loop import replay_mix  # noqa: E402
+
+SAMPLE = Path(__file__).parent / "data" / "sample"
+
+
+def test_replay_mix_draws_the_replayed_share() -> None:
+    cell, replay = list(range(10)), list(range(100, 400))  # a few cell frames, many replayed
+    data, sampler = replay_mix(cell, replay, 0.3)
+    torch.manual_seed(0)
+    draws = [data[i] for _, i in zip(range(4000), iter(sampler), strict=False)]
+    replayed = sum(d >= 100 for d in draws) / len(draws)
+    assert abs(replayed - 0.3) < 0.03
+    # Each set's scenes uniformly within it: every cell frame is drawn.
+    assert {d for d in draws if d < 100} == set(cell)
+
+
+@pytest.mark.slow
+def test_finetune_warm_starts_replays_and_records_its_segment(tmp_path: Path) -> None:
+    def mmrnet(*args: str) -> None:
+        subprocess.run([sys.executable, "-m", "service.cli", *args], check=True, cwd=tmp_path)
+
+    mmrnet("train", "--data", str(SAMPLE), "--out", "base", "--profile", "tiny", "--threads", "1")
+    mmrnet(
+        "train", "--data", str(SAMPLE), "--out", "cell", "--profile", "tiny", "--threads", "1",
+        "--init-from", "base/last.pt", "--replay", str(SAMPLE), "--replay-fraction", "0.5",
+    )  # fmt: skip
+    state = torch.load(tmp_path / "cell" / "last.pt", weights_only=False)
+    first, second = state["segments"]
+    assert first["replay"] is None and second["replay"] == {"data": str(SAMPLE), "fraction": 0.5}
+    assert second["init_from"] == "base/last.pt" and second["steps"] == 6
+    run = json.loads((tmp_path / "cell" / "run.json").read_text())
+    assert run["settings"]["replay"] == str(SAMPLE)
