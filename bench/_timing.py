@@ -11,7 +11,7 @@ import time
 from collections.abc import Callable
 from pathlib import Path
 
-from model_export.machine import cpu_flags, cpu_model
+from model_export.common.machine import cpu_flags, cpu_model
 
 # The CPU features onnxruntime's int8 kernels use when present.
 INT8_FLAGS = ("avx2", "avx512f", "avx512_vnni", "avx_vnni", "amx_int8")

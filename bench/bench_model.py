@@ -40,10 +40,10 @@ from model_export.checkpoint.meta import (  # noqa: E402
     test_time_overrides,
 )
 from model_export.data.dataset import BinPickingDataset  # noqa: E402
+from model_export.evaluation.predict import OnnxPredictor, TorchPredictor  # noqa: E402
+from model_export.export.graph import export_onnx  # noqa: E402
 from model_export.model import MMRNet  # noqa: E402
 from model_export.model.norm import torch_onnx_form  # noqa: E402
-from model_export.onnx_export import export_onnx  # noqa: E402
-from model_export.predict import OnnxPredictor, TorchPredictor  # noqa: E402
 from model_export.quantization.cli import calibration_feeds, quantize  # noqa: E402
 from service.contract import CONDITIONS, Condition  # noqa: E402
 

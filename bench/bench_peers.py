@@ -49,8 +49,8 @@ from model_export.checkpoint.meta import (  # noqa: E402
     test_time_overrides,
 )
 from model_export.data.dataset import BinPickingDataset  # noqa: E402
-from model_export.onnx_export import MASK_SIZE, OPSET  # noqa: E402
-from model_export.predict import TorchPredictor  # noqa: E402
+from model_export.evaluation.predict import TorchPredictor  # noqa: E402
+from model_export.export.graph import MASK_SIZE, OPSET  # noqa: E402
 from service.contract import Condition  # noqa: E402
 from service.perception.preprocess import PreprocessParams  # noqa: E402
 

@@ -21,11 +21,17 @@ COMMANDS: dict[str, tuple[str, str]] = {
         "model_export.data.metagraspnet",
         "convert a MetaGraspNet simulated scene folder to this project's dataset layout",
     ),
-    "train": ("model_export.train", "train an MMRNet variant"),
-    "export": ("model_export.export", "export a trained checkpoint to ONNX with its model card"),
-    "eval": ("model_export.evaluate", "evaluate a model: COCO AP per condition and MC scores"),
+    "train": ("model_export.training.cli", "train an MMRNet variant"),
+    "export": (
+        "model_export.export.cli",
+        "export a trained checkpoint to ONNX with its model card",
+    ),
+    "eval": (
+        "model_export.evaluation.cli",
+        "evaluate a model: COCO AP per condition and MC scores",
+    ),
     "eval-shapes": (
-        "model_export.shapes",
+        "model_export.evaluation.shapes_cli",
         "fused mask AP and call time of a dynamic-input model at other camera shapes",
     ),
     "pack-scenes": (
@@ -50,7 +56,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
         "measure silent sensor faults through the service's dataplane",
     ),
     "geometry-eval": (
-        "model_export.geometry_eval",
+        "model_export.geometry.cli",
         "measure the served 3D (centroids, normals) against the simulator's ground truth",
     ),
     "label-export": (

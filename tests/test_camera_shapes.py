@@ -103,9 +103,9 @@ def test_a_dynamic_export_runs_any_shape_as_eager_torch_does(tmp_path: Path) -> 
     torch = pytest.importorskip("torch")
     import onnx
 
+    from model_export.evaluation.predict import OnnxPredictor, TorchPredictor
+    from model_export.export.graph import export_onnx
     from model_export.model import build_model, model_config
-    from model_export.onnx_export import export_onnx
-    from model_export.predict import OnnxPredictor, TorchPredictor
 
     torch.manual_seed(0)
     model = build_model(model_config("gated", "efficientnet_lite0", (240, 320)), imagenet=True)

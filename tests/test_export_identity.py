@@ -19,7 +19,7 @@ from arch_fixture import REFERENCE, run_onnx, seeded_state_dict
 def test_export_matches_the_pre_refactor_reference(tmp_path: Path) -> None:
     import torch
 
-    from model_export.export import export_onnx
+    from model_export.export.graph import export_onnx
     from model_export.model import ModelConfig, build_model
 
     model = build_model(ModelConfig()).eval()

@@ -21,22 +21,25 @@ OTHERS = (
     "model_export.sim",
     "model_export.data",
     "model_export.risk",
-    "model_export.geometry_eval",
+    "model_export.geometry",
 )
 # Command modules -> the torch-side modules their run() imports.
 COMMAND_LAZIES = {
-    "model_export.train": {"model_export.training.loop"},
-    "model_export.export": {"model_export.checkpoint.load", "model_export.weights"},
-    "model_export.evaluate": {"model_export.checkpoint.load"},
+    "model_export.training.cli": {"model_export.training.loop"},
+    "model_export.export.cli": {"model_export.checkpoint.load", "model_export.checkpoint.weights"},
+    "model_export.evaluation.cli": {"model_export.checkpoint.load"},
     "model_export.study.cli": {"model_export.study.evaluation", "model_export.study.runs"},
     # The torch re-export before quantizing (--group-norm torch).
     "model_export.quantization.cli": {
         "model_export.model",
         "model_export.model.norm",
-        "model_export.onnx_export",
-        "model_export.weights",
+        "model_export.export.graph",
+        "model_export.checkpoint.weights",
     },
 }
+# Library modules that stay torch-free for a command's options -> the torch side their functions
+# import: export_onnx folds a pretrained trunk's BatchNorm.
+LIBRARY_LAZIES = {"model_export.export.graph": {"model_export.model.efficientnet_lite"}}
 
 
 def _module_name(path: Path) -> str:
@@ -117,7 +120,8 @@ def test_function_level_imports_are_heavy_libraries_or_a_command_driving_torch()
     for module in sorted(modules):
         if module.startswith(OTHERS):
             continue
-        assert lazy[module] <= COMMAND_LAZIES.get(module, set()), module
+        allowed = COMMAND_LAZIES.get(module, set()) | LIBRARY_LAZIES.get(module, set())
+        assert lazy[module] <= allowed, module
         assert all(t.split(".")[0] in HEAVY for t in lazy_external[module]), module
 
 

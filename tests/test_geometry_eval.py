@@ -12,7 +12,7 @@ from pathlib import Path
 
 import pytest
 
-from model_export.geometry_eval import (
+from model_export.geometry.cli import (
     angle_deg,
     evaluate,
     in_process,

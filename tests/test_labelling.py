@@ -20,7 +20,7 @@ from pycocotools import mask as mask_utils
 from pycocotools.coco import COCO
 
 from model_export.data.dataset import BinPickingDataset
-from model_export.evaluation import coco_ap, ground_truth
+from model_export.evaluation.metrics import coco_ap, ground_truth
 from model_export.labelling.geometry import mask_to_polygons
 from model_export.labelling.ingest import heldout_scenes
 from model_export.labelling.job import FRAMES, JOB_ANNOTATIONS, LABEL_STUDIO_COCO

@@ -129,7 +129,8 @@ def test_pass_names_are_conditions_or_their_onnx_prefixes() -> None:
 
 @pytest.mark.parametrize("variant", ["gated", "concat"])
 def test_legacy_pass_names_give_the_same_passes_keyed_as_given(variant: str) -> None:
-    """export.py and predict.py still pass ("fused", "rgb", "depth") and read those keys."""
+    """export/graph.py and evaluation/predict.py still pass ("fused", "rgb", "depth") and read
+    those keys."""
     torch.manual_seed(0)
     model = build_model(ModelConfig(variant=variant, **SMALL)).eval()
     model.roi_heads.score_thresh = 0.0

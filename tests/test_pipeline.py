@@ -17,9 +17,9 @@ pytest.importorskip("pybullet")
 from model_export.checkpoint.load import load_checkpoint  # noqa: E402
 from model_export.checkpoint.meta import read_checkpoint  # noqa: E402
 from model_export.data.dataset import BinPickingDataset  # noqa: E402
-from model_export.evaluation import presence_of  # noqa: E402
-from model_export.onnx_export import export_onnx  # noqa: E402
-from model_export.predict import OnnxPredictor, TorchPredictor  # noqa: E402
+from model_export.evaluation.metrics import presence_of  # noqa: E402
+from model_export.evaluation.predict import OnnxPredictor, TorchPredictor  # noqa: E402
+from model_export.export.graph import export_onnx  # noqa: E402
 from service.cli import main  # noqa: E402
 from service.contract import CONDITIONS, Condition  # noqa: E402
 

@@ -86,8 +86,8 @@ def test_export_records_the_preprocessing_and_stays_bit_reproducible(tmp_path: P
     torch = pytest.importorskip("torch")
     from arch_fixture import seeded_state_dict
 
+    from model_export.export.graph import export_onnx
     from model_export.model import ModelConfig, build_model
-    from model_export.onnx_export import export_onnx
 
     model = build_model(ModelConfig(input_height=64, input_width=96)).eval()
     # Seeded weights, as test_export_identity's (a freshly initialised model does not export).

@@ -15,8 +15,8 @@ import onnx
 import pytest
 from api_helpers import files_of
 
-from model_export.card import render_card
 from model_export.data.dataset import BinPickingDataset
+from model_export.export.card import render_card
 from model_export.quantization.gate import GATE_IMAGE_MC, GATE_MASK_AP, quality_gate
 from service.cli import main
 from service.contract import Condition

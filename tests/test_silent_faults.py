@@ -11,7 +11,7 @@ import pytest
 pytest.importorskip("sklearn")
 
 from model_export.data.dataset import BinPickingDataset
-from model_export.evaluation import GOOD_IOU
+from model_export.evaluation.metrics import GOOD_IOU
 from model_export.risk.collect import best_ious, collect
 from model_export.risk.report import render_sweep
 from model_export.risk.silent_faults import (

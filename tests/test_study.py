@@ -16,8 +16,8 @@ import numpy as np
 import pytest
 
 from model_export.data.augment import SceneArrays
-from model_export.evaluation import DetectionRecord
-from model_export.faults import FAULTS, apply_fault, valid_depth
+from model_export.evaluation.metrics import DetectionRecord
+from model_export.study.faults import FAULTS, apply_fault, valid_depth
 from model_export.study.result import StudyResult
 from model_export.study.statistics import (
     auroc,
@@ -199,7 +199,7 @@ def test_depth_dropout_invalidates_that_share_of_valid_depth(
 
 
 def test_depth_noise_x3_adds_twice_root_two_sensor_sigma(scene: SceneArrays) -> None:
-    from model_export.faults import SENSOR_NOISE_K
+    from model_export.study.faults import SENSOR_NOISE_K
 
     out = _fault(scene, "depth_noise_x3")
     valid = valid_depth(scene.depth_m)
@@ -455,8 +455,8 @@ def test_tables_compare_gated_and_show_default_as_an_extra_row() -> None:
 
 def test_concat_passes_are_truly_unimodal() -> None:
     torch = pytest.importorskip("torch")
+    from model_export.evaluation.predict import TorchPredictor
     from model_export.model import ModelConfig, build_model
-    from model_export.predict import TorchPredictor
 
     torch.manual_seed(0)
     model = build_model(ModelConfig(variant="concat", input_height=64, input_width=96)).eval()

@@ -14,7 +14,7 @@ torch = pytest.importorskip("torch")
 pytest.importorskip("onnx")
 
 from model_export.checkpoint.meta import RunInfo  # noqa: E402
-from model_export.weights import (  # noqa: E402
+from model_export.checkpoint.weights import (  # noqa: E402
     FORMAT,
     load_init_weights,
     load_weights,
@@ -63,9 +63,9 @@ def test_weights_recovered_from_the_bundled_onnx_reproduce_it(one_thread, tmp_pa
     from onnx import numpy_helper
 
     from model_export.data.dataset import BinPickingDataset
+    from model_export.evaluation.predict import OnnxPredictor, TorchPredictor
+    from model_export.export.graph import export_onnx
     from model_export.model import ModelConfig, build_model
-    from model_export.onnx_export import export_onnx
-    from model_export.predict import OnnxPredictor, TorchPredictor
 
     state, config, metadata = load_init_weights(BUNDLED)
     card = json.loads(BUNDLED.with_suffix(".json").read_text())
@@ -132,7 +132,7 @@ def test_committed_weights_reproduce_the_bundled_model(tmp_path: Path) -> None:
     bit, and both name the same training segments."""
     from arch_fixture import run_onnx
 
-    from model_export.export import export_onnx
+    from model_export.export.graph import export_onnx
     from model_export.model import ModelConfig, build_model
     from service.contract import CONDITIONS
 

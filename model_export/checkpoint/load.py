@@ -6,8 +6,8 @@ from pathlib import Path
 from typing import Any
 
 from model_export.checkpoint.meta import TEST_TIME_FIELDS, metadata, read_checkpoint
+from model_export.checkpoint.weights import FORMAT as WEIGHTS_FORMAT
 from model_export.model import MMRNet, ModelConfig, build_model
-from model_export.weights import FORMAT as WEIGHTS_FORMAT
 
 
 def load_checkpoint(

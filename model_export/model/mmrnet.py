@@ -127,9 +127,9 @@ class MMRNet(nn.Module):
         """The passes of one image (``presence`` [1, 2]) from one extraction.
 
         Each pass is a ``Condition``, or for now its ONNX prefix (``fused``, ``rgb``,
-        ``depth``: the names export.py and predict.py pass); the detections are keyed by the
-        names as given. Each pass fuses on its own presence (the request's, masked by the
-        condition's); the heads then run once on the passes stacked as a batch, which
+        ``depth``: the names export/graph.py and evaluation/predict.py pass); the detections are
+        keyed by the names as given. Each pass fuses on its own presence (the request's, masked
+        by the condition's); the heads then run once on the passes stacked as a batch, which
         onnxruntime spreads over its threads far better than one small pass after another.
         Returns (detections per pass, the fused pass's gate map [2, h, w] at ``GATE_SCALE``,
         or None without gates or without a fused pass).

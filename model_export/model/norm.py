@@ -34,7 +34,7 @@ class GroupNorm(nn.GroupNorm):
     onnxruntime runs in its blocked NCHWc layout straight on the convolution's output), and
     the norm is one per-channel multiply-add: 2-4% faster in onnxruntime
     (``bench/bench_model.py`` times both forms). ``is_in_onnx_export`` holds under the
-    TorchScript exporter that ``model_export/export.py`` uses.
+    TorchScript exporter that ``model_export/export/cli.py`` uses.
     """
 
     def __init__(self, num_groups: int, num_channels: int, eps: float = 1e-5) -> None:

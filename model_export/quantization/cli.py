@@ -29,8 +29,8 @@ from typing import Any
 
 import numpy as np
 
-from model_export.card import write_card
 from model_export.data.dataset import BinPickingDataset, Sample
+from model_export.export.card import write_card
 from service.contract import CONDITIONS
 from service.inference.provenance import file_sha256
 from service.inference.session import DEPTH_INPUT, PRESENCE_INPUT, RGB_INPUT
@@ -153,10 +153,10 @@ def export_torch_group_norm(onnx_path: Path, card: dict[str, Any], out: Path) ->
     GroupNorm in torch's own form (``model.norm.torch_onnx_form``): the same function, within
     float noise, whose activations each have one consumer, so that onnxruntime dequantizes
     each once (MC-scored INT8 1.19x float, against 1.11x from our form: bench_model)."""
+    from model_export.checkpoint.weights import recover_state_dict
+    from model_export.export.graph import export_onnx
     from model_export.model import ModelConfig, build_model
     from model_export.model.norm import torch_onnx_form
-    from model_export.onnx_export import export_onnx
-    from model_export.weights import recover_state_dict
 
     model = build_model(ModelConfig(**card["model"]))
     model.load_state_dict(recover_state_dict(onnx_path, card["model"]))

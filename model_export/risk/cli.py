@@ -23,7 +23,7 @@ from typing import Any
 
 import numpy as np
 
-from model_export.evaluation import CATCH
+from model_export.evaluation.metrics import CATCH
 from model_export.risk.collect import Evidence, collect
 from model_export.risk.silent_faults import HELD_OUT_OF_RISK_FIT, FaultMix
 from service.dataplane.safety import risk_reasons
@@ -210,7 +210,7 @@ def run(args: argparse.Namespace) -> int:
             f"{s['at_operating_point']['good_flagged']:.0%} of good; ECE {s['ece']:.3f}"
         )
     if args.card:
-        from model_export.card import write_card
+        from model_export.export.card import write_card
 
         card = json.loads(args.card.read_text())
         card["pick_risk"] = summary

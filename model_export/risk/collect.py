@@ -17,7 +17,7 @@ import numpy as np
 from pycocotools import mask as mask_utils
 
 from model_export.data.dataset import BinPickingDataset
-from model_export.evaluation import GOOD_IOU
+from model_export.evaluation.metrics import GOOD_IOU
 from model_export.risk.silent_faults import FaultMix, scene_bytes
 from service.dataplane.model import SegmentationModel
 from service.dataplane.result import SegmentParams, SegmentResult

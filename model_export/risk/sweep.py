@@ -28,7 +28,7 @@ from typing import Any
 
 import numpy as np
 
-from model_export.evaluation import GOOD_IOU
+from model_export.evaluation.metrics import GOOD_IOU
 from model_export.risk.collect import best_ious
 from model_export.risk.report import auroc_or_chance, render_sweep
 from model_export.risk.silent_faults import HELD_OUT_OF_RISK_FIT, SILENT_FAULTS, scene_bytes

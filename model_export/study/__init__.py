@@ -19,9 +19,10 @@ models/mmrnet_default.json; ``--train`` never trains it.
 
 The package follows the study's steps: ``variants`` (what is compared, the paper's numbers),
 ``options``, ``runs`` (checkpoints; training the missing ones), ``evaluation`` (AP, MC,
-reliability, faults, gates), ``statistics``, ``claims``, ``figures`` and ``report`` /
-``report_bundled`` (Markdown templates, with ``labels``), all on ``result``, the typed record
-``study.json`` holds; ``cli`` runs them in that order.
+reliability, faults from ``faults``' simulated sensor faults, gates), ``statistics``,
+``claims``, ``figures`` and ``report`` / ``report_bundled`` (Markdown templates, with
+``labels``), all on ``result``, the typed record ``study.json`` holds; ``cli`` runs them in that
+order.
 """
 
 from __future__ import annotations

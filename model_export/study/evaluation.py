@@ -2,7 +2,7 @@
 model the reliability of MC, the sensor-fault sweep and the gate maps.
 
 Detections, MC and the health -> condition decision go through the service's own data plane
-(``service.dataplane``), as in ``model_export.evaluation``.
+(``service.dataplane``), as in ``model_export.evaluation.metrics``.
 """
 
 from __future__ import annotations
@@ -16,9 +16,9 @@ import numpy as np
 
 from model_export.checkpoint.load import load_checkpoint
 from model_export.checkpoint.meta import RunInfo
-from model_export.conditions import unimodal
+from model_export.common.conditions import unimodal
 from model_export.data.dataset import BinPickingDataset, letterbox_scene, model_depth
-from model_export.evaluation import (
+from model_export.evaluation.metrics import (
     ALL_DETECTIONS,
     CATCH,
     GOOD_IOU,
@@ -30,9 +30,9 @@ from model_export.evaluation import (
     evaluate_split,
     presence_of,
 )
-from model_export.faults import FAULTS, apply_fault
+from model_export.evaluation.predict import TorchPredictor
 from model_export.model import MMRNet
-from model_export.predict import TorchPredictor
+from model_export.study.faults import FAULTS, apply_fault
 from model_export.study.options import StudyOptions
 from model_export.study.result import (
     Count,

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 from collections import Counter
 
-from model_export.evaluation import SHIFTED_VAL
+from model_export.evaluation.metrics import SHIFTED_VAL
 from model_export.study.labels import (
     MIN_BAD,
     absent,

@@ -3,9 +3,9 @@ reliability of MC against confidence, the sensor faults and the gate heatmaps.""
 
 from __future__ import annotations
 
-from model_export.conditions import unimodal
-from model_export.evaluation import GOOD_IOU
-from model_export.faults import FAULTS
+from model_export.common.conditions import unimodal
+from model_export.evaluation.metrics import GOOD_IOU
+from model_export.study.faults import FAULTS
 from model_export.study.labels import MIN_BAD, after, figure, fmt
 from model_export.study.result import FaultRun, StudyResult, percent
 from model_export.study.variants import BUNDLED, PAPER, SPLITS

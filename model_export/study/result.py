@@ -3,7 +3,7 @@ what the report and figures are rendered from.
 
 ``StudyResult.to_json`` writes the file; ``StudyResult.from_json`` reads it back, including
 files from before the one condition vocabulary (their ``both`` / ``rgb_off`` / ``depth_off``
-keys are read as ``fused`` / ``depth_only`` / ``rgb_only``: ``model_export.conditions``).
+keys are read as ``fused`` / ``depth_only`` / ``rgb_only``: ``model_export.common.conditions``).
 """
 
 from __future__ import annotations
@@ -12,8 +12,8 @@ from dataclasses import dataclass, field
 from typing import Any, TypedDict
 
 from model_export.checkpoint.meta import RunInfo
-from model_export.evaluation import APScores, SplitSummary
-from model_export.plain import OMIT_NONE, from_plain, to_plain
+from model_export.common.plain import OMIT_NONE, from_plain, to_plain
+from model_export.evaluation.metrics import APScores, SplitSummary
 from service.contract import Condition
 
 

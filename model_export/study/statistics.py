@@ -10,7 +10,7 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from model_export.evaluation import CATCH, DetectionRecord
+from model_export.evaluation.metrics import CATCH, DetectionRecord
 from model_export.study.result import Bin, Curve, FlagStats, SplitReliability
 
 THRESHOLD_STEP = 0.01

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from model_export.evaluation import SHIFTED_VAL
+from model_export.evaluation.metrics import SHIFTED_VAL
 from service.contract import Condition
 
 SPLITS = ("train", "val", SHIFTED_VAL, "test", "test-novel")

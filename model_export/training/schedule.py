@@ -28,7 +28,7 @@ class Profile:
 
 PROFILES = {
     # Sized for this project's 2-core CPU machines: 1.05-1.6 s/step at 240x320 (the default
-    # model's segments; the CPU model decides, see model_export/machine.py).
+    # model's segments; the CPU model decides, see model_export/common/machine.py).
     "cpu": Profile(8000, 2, 3e-4, 300, 1000, 40, 100, 1),
     "gpu": Profile(30000, 8, 6e-4, 1000, 2000, 100, 500, 6),
     # A warm-started model on a cell's few hundred labelled frames (docs/cell.md): short, at a

@@ -35,7 +35,7 @@ from typing import Any
 import numpy as np
 from pycocotools import mask as mask_utils
 
-from model_export.card import write_card
+from model_export.export.card import write_card
 from service.settings import DEFAULT_MODEL_PATH, REPO_ROOT
 
 MATCH_IOU = 0.5

@@ -18,11 +18,11 @@ from typing import Any
 import numpy as np
 import torch
 
-from model_export.card import card_segments
+from model_export.export.card import card_segments
+from model_export.export.graph import export_onnx
 from model_export.model import ModelConfig, build_model
 from model_export.model.fusion import SoftGateFusion
 from model_export.model.norm import torch_onnx_form
-from model_export.onnx_export import export_onnx
 
 FORMAT = "mmrnet-weights-1"
 StateDict = dict[str, torch.Tensor]

@@ -11,13 +11,10 @@ import argparse
 import json
 from pathlib import Path
 
-from model_export.card import model_card, write_card
 from model_export.checkpoint.meta import add_test_time_arguments, test_time_overrides
-from model_export.onnx_export import OPSET, export_onnx, verify_parity
+from model_export.export.card import model_card, write_card
+from model_export.export.graph import OPSET, export_onnx, verify_parity
 from service.contract import CONDITIONS, Condition
-
-# export_onnx is the exporter's (onnx_export); callers of the command module import it here too.
-__all__ = ["add_arguments", "export_onnx", "run"]
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -55,7 +52,7 @@ def run(args: argparse.Namespace) -> int:
 
     model, meta = load_checkpoint(args.checkpoint, test_time_overrides(args))
     if args.weights:
-        from model_export.weights import round_to_float16
+        from model_export.checkpoint.weights import round_to_float16
 
         round_to_float16(model)
     conditions = CONDITIONS if args.passes == "all" else (Condition.FUSED,)
@@ -71,7 +68,7 @@ def run(args: argparse.Namespace) -> int:
         card["onnx_parity"] = verify_parity(model, args.out, args.verify, args.verify_scenes)
         print(f"onnxruntime vs eager torch: {card['onnx_parity']}")
     if args.weights:
-        from model_export.weights import save_weights
+        from model_export.checkpoint.weights import save_weights
 
         card["weights"] = {"file": args.weights.name, "float16": True}
         metadata = {

@@ -14,7 +14,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from model_export.conditions import condition_of
+from model_export.common.conditions import condition_of
 from service.contract import CONDITIONS, Condition
 from service.inference.session import ModelOutput, OnnxModel, PassOutput
 

@@ -3,7 +3,7 @@
 Conditions are the contract's (``service.contract.Condition``): ``fused`` (both inputs),
 ``rgb_only`` (depth off) and ``depth_only`` (RGB off), the paper's Table 2. AP is computed by
 pycocotools' COCOeval; the MC score by the service's own data plane
-(``model_export.evaluation``).
+(``model_export.evaluation.metrics``).
 """
 
 from __future__ import annotations
@@ -16,13 +16,13 @@ from typing import Any
 
 import numpy as np
 
-from model_export.card import file_sha256, write_card
 from model_export.checkpoint.meta import add_test_time_arguments, test_time_overrides
-from model_export.conditions import unimodal
+from model_export.common.conditions import unimodal
+from model_export.common.plain import to_plain
 from model_export.data.dataset import BinPickingDataset
-from model_export.evaluation import EvalReport, Predictor, evaluate_split
-from model_export.plain import to_plain
-from model_export.predict import OnnxPredictor, TorchPredictor
+from model_export.evaluation.metrics import EvalReport, Predictor, evaluate_split
+from model_export.evaluation.predict import OnnxPredictor, TorchPredictor
+from model_export.export.card import file_sha256, write_card
 from model_export.quantization.gate import gate_record
 from service.contract import CONDITIONS, MODALITIES, Condition
 

@@ -5,7 +5,7 @@ and given its evaluation by ``mmrnet eval --card``. Its ``training`` names the c
 hardware and every schedule segment behind the weights (``training.segments``, from the
 checkpoint; ``steps`` and ``wall_time_s`` are their totals). Cards from before segments were
 recorded describe one segment (:func:`card_segments`), and their ``evaluation`` may use the
-old condition keys (``model_export.conditions``): both still render.
+old condition keys (``model_export.common.conditions``): both still render.
 """
 
 from __future__ import annotations
@@ -16,10 +16,11 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from model_export.checkpoint.meta import is_complete, segments_of
-from model_export.evaluation import EvalReport
-from model_export.machine import cpu_model
+from model_export.common.machine import cpu_model
+from model_export.common.plain import from_plain
+from model_export.evaluation.metrics import EvalReport
+from model_export.evaluation.shapes import ShapeRow, render
 from model_export.model.config import ModelConfig
-from model_export.plain import from_plain
 from model_export.quantization.gate import GATE_SPLIT, quality_gate
 from service.contract import CONDITIONS, Condition
 from service.inference.provenance import file_sha256
@@ -266,8 +267,6 @@ def _input_md(m: dict[str, Any]) -> str:
 def _input_shapes_md(record: dict[str, Any] | None) -> str:
     if not record:
         return "Not measured (a fixed-input model is letterboxed into its input)."
-    from model_export.shapes import ShapeRow, render
-
     rows = render([ShapeRow(**r) for r in record["rows"]])
     return (
         f"Command: `{record['command']}` on {record['cpu']}, {record['threads']} threads.\n\n{rows}"

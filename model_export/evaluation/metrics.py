@@ -2,9 +2,9 @@
 training's validation and the study measure).
 
 A model is evaluated through a predictor, ``predictor(rgb, depth, presence) -> ModelOutput``
-(``model_export.predict``: eager torch or the service's ONNX runner), so this module needs
-neither torch nor onnxruntime. AP is pycocotools' COCOeval, class-agnostic, x100. Detections
-reach the dataset's stored size and the MC score through the service's own data plane
+(``model_export.evaluation.predict``: eager torch or the service's ONNX runner), so this module
+needs neither torch nor onnxruntime. AP is pycocotools' COCOeval, class-agnostic, x100.
+Detections reach the dataset's stored size and the MC score through the service's own data plane
 (``service.dataplane.postprocess``: threshold -> paste -> RLE -> MC), so what is measured here
 is what the service computes.
 """
@@ -23,7 +23,7 @@ from pycocotools import mask as mask_utils
 from pycocotools.coco import COCO
 from pycocotools.cocoeval import COCOeval
 
-from model_export.conditions import unimodal
+from model_export.common.conditions import unimodal
 from model_export.data.dataset import BinPickingDataset
 from service.contract import CONDITIONS, MODALITIES, Condition, Modality
 from service.dataplane.postprocess import Detections, consistency, detections_at

@@ -3,7 +3,7 @@
 Results of evaluation and the study are dataclasses; their files are the same records as plain
 JSON. :func:`from_plain` rebuilds a record from its type hints, so a file written by an older
 version still loads: mapping keys typed :class:`~service.contract.Condition` go through
-:func:`model_export.conditions.condition_of`, which reads the old condition words.
+:func:`model_export.common.conditions.condition_of`, which reads the old condition words.
 """
 
 from __future__ import annotations
@@ -17,7 +17,7 @@ from typing import Any, TypeVar, Union, get_args, get_origin, get_type_hints, is
 
 import numpy as np
 
-from model_export.conditions import condition_of
+from model_export.common.conditions import condition_of
 from service.contract import Condition
 
 T = TypeVar("T")

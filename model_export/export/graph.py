@@ -15,10 +15,10 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from model_export.conditions import condition_of
+from model_export.common.conditions import condition_of
 from model_export.data.dataset import BinPickingDataset
-from model_export.evaluation import presence_of
-from model_export.predict import OnnxPredictor, TorchPredictor
+from model_export.evaluation.metrics import presence_of
+from model_export.evaluation.predict import OnnxPredictor, TorchPredictor
 from service.contract import CONDITIONS, GATE_OUTPUT, INPUT_NAMES, Condition, output_names
 from service.perception.letterbox import INPUT_STRIDE
 from service.perception.preprocess import METADATA_KEY, PreprocessParams
