@@ -67,6 +67,10 @@ COMMANDS: dict[str, tuple[str, str]] = {
         "model_export.labelling.cli:LabelImport",
         "import a labelling tool's COCO export of a job as train and held-out datasets",
     ),
+    "release-cell": (
+        "model_export.release.cli",
+        "a cell's fine-tuned checkpoint to a served model directory, or a refusal with figures",
+    ),
     "serve": ("service.api.serve", "run the HTTP inference service"),
 }
 

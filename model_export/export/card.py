@@ -321,7 +321,8 @@ def _quantization_md(card: dict[str, Any]) -> str:
             rows.append(
                 QUANTIZATION_MC_ROW.format(split=split, float_mc=fm, int8_mc=im, change=im - fm)
             )
-    gate = quality_gate(q["float_evaluation"] or {}, card.get("evaluation") or {})
+    gate_split = q.get("gate_split", GATE_SPLIT)
+    gate = quality_gate(q["float_evaluation"] or {}, card.get("evaluation") or {}, gate_split)
     return QUANTIZATION.format(
         command=q["command"],
         source=q["source"]["file"],
@@ -331,7 +332,7 @@ def _quantization_md(card: dict[str, Any]) -> str:
         calibration=", ".join(f"{n} scenes of `{d}`" for d, n in q["calibration"].items()),
         float_nodes=", ".join(f"`{p}`" for p in q["float_nodes"]) or "nothing beyond the default",
         rows="\n".join(rows) or "| - | not evaluated yet | | | |",
-        gate_split=GATE_SPLIT,
+        gate_split=gate_split,
         verdict="not measured" if gate is None else ("passed" if gate.passed else "failed"),
         reason=gate.reason if gate else "evaluate the model with `mmrnet eval --card`",
     )

@@ -31,6 +31,7 @@ import numpy as np
 
 from model_export.data.dataset import BinPickingDataset, Sample
 from model_export.export.card import write_card
+from model_export.quantization.gate import GATE_SPLIT
 from service.contract import CONDITIONS
 from service.inference.provenance import file_sha256
 from service.inference.session import DEPTH_INPUT, PRESENCE_INPUT, RGB_INPUT
@@ -67,6 +68,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         metavar="PREFIX",
         help="keep nodes whose name starts with one of these in float (e.g. /roi_heads/)",
     )
+    parser.add_argument(
+        "--gate-split",
+        default=GATE_SPLIT,
+        help="the split whose evaluation gates the INT8 model against its float source (a "
+        "cell's release gates on its held-out frames)",
+    )
 
 
 def run(args: argparse.Namespace) -> int:
@@ -81,7 +88,12 @@ def run(args: argparse.Namespace) -> int:
 
     start = time.perf_counter()
     size = input_size(float_card)
-    splits = [BinPickingDataset(d, size, limit=args.calibration_scenes) for d in args.calibration]
+    # A dynamic-input model is calibrated on scenes at their own shape, as it is served.
+    short_side = min(size) if float_card["model"].get("dynamic_input") else None
+    splits = [
+        BinPickingDataset(d, size, limit=args.calibration_scenes, short_side=short_side)
+        for d in args.calibration
+    ]
     # Counted in scenes: a scene whose depth the service would refuse gives fewer feeds.
     samples = tqdm(
         (scenes[i] for scenes in splits for i in range(len(scenes))),
@@ -112,6 +124,7 @@ def run(args: argparse.Namespace) -> int:
             "group_norm": args.group_norm,
             "op_types": list(OP_TYPES),
             "float_nodes": list(args.float_nodes),
+            "gate_split": args.gate_split,
             "float_node_count": len(excluded),
             "wall_time_s": round(time.perf_counter() - start, 1),
         },

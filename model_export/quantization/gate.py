@@ -22,16 +22,19 @@ class GateResult:
     reason: str
 
 
-def quality_gate(float_eval: dict[str, Any], quantized_eval: dict[str, Any]) -> GateResult | None:
-    """The gate on ``GATE_SPLIT``: every condition's mask AP within ``GATE_MASK_AP`` of the
-    float model's and the image mask MC within ``GATE_IMAGE_MC``. None until both are measured.
+def quality_gate(
+    float_eval: dict[str, Any], quantized_eval: dict[str, Any], split: str = GATE_SPLIT
+) -> GateResult | None:
+    """The gate on ``split`` (the test split's name; a cell's release gates on its held-out
+    frames): every condition's mask AP within ``GATE_MASK_AP`` of the float model's and the
+    image mask MC within ``GATE_IMAGE_MC``. None until both are measured.
 
     A condition or an image MC the quantized model has no figure for (it detected nothing)
     fails the gate.
     """
     try:
-        f = float_eval["splits"][GATE_SPLIT]
-        q = quantized_eval["splits"][GATE_SPLIT]
+        f = float_eval["splits"][split]
+        q = quantized_eval["splits"][split]
     except KeyError:
         return None
     failures: list[str] = []
@@ -58,11 +61,13 @@ def quality_gate(float_eval: dict[str, Any], quantized_eval: dict[str, Any]) -> 
         if failures
         else f"every condition within {GATE_MASK_AP} mask AP, image MC within {GATE_IMAGE_MC}"
     )
-    return GateResult(GATE_SPLIT, drops, mc_change, not failures, reason)
+    return GateResult(split, drops, mc_change, not failures, reason)
 
 
 def gate_record(card: dict[str, Any]) -> dict[str, Any] | None:
-    """A quantized model card's gate, JSON-ready; None until its test split is evaluated."""
+    """A quantized model card's gate, JSON-ready; None until its gate split is evaluated."""
     q = card["quantization"]
-    gate = quality_gate(q["float_evaluation"], card.get("evaluation") or {})
+    gate = quality_gate(
+        q["float_evaluation"], card.get("evaluation") or {}, q.get("gate_split", GATE_SPLIT)
+    )
     return asdict(gate) if gate else None
