@@ -74,9 +74,21 @@ def test_export_writes_card_and_metadata(trained: dict[str, Path]) -> None:
     assert (meta["input_height"], meta["input_width"]) == ("96", "128")
 
 
-def test_export_writes_groupnorm_as_per_channel_means(trained: dict[str, Path]) -> None:
+def test_export_folds_the_pretrained_trunks_norm_and_writes_groupnorm_as_channel_means(
+    trained: dict[str, Path], tmp_path: Path
+) -> None:
+    """The trained (pretrained-trunk) model's graph has no normalisation node at all: its
+    frozen BatchNorm is folded and its FPN has none. The ResNet trunks' GroupNorm (models up to
+    0.4.2) exports as per-channel means."""
     onnx = pytest.importorskip("onnx")
+    from model_export.model import ModelConfig, build_model
+
     ops = {node.op_type for node in onnx.load(trained["onnx"]).graph.node}
+    assert not ops & {"BatchNormalization", "InstanceNormalization", "GlobalAveragePool"}
+    path = tmp_path / "resnet.onnx"
+    resnet = build_model(ModelConfig(input_height=64, input_width=96)).eval()
+    export_onnx(resnet, path, ("fused",), "resnet", "0")
+    ops = {node.op_type for node in onnx.load(path).graph.node}
     assert "GlobalAveragePool" in ops and "InstanceNormalization" not in ops
 
 

@@ -139,7 +139,8 @@ def test_committed_weights_reproduce_the_bundled_model(tmp_path: Path) -> None:
     assert WEIGHTS.stat().st_size <= 30 * 2**20
     state, config, metadata = load_weights(WEIGHTS)
     card = json.loads(BUNDLED.with_suffix(".json").read_text())
-    assert config == ModelConfig(**card["model"]).to_dict()
+    # Fields added since (the trunk, ...) mean, by their defaults, what the file was trained as.
+    assert ModelConfig(**config).to_dict() == ModelConfig(**card["model"]).to_dict()
     assert metadata["onnx_sha256"] == hashlib.sha256(BUNDLED.read_bytes()).hexdigest()
     assert metadata["segments"] == card["training"]["segments"]
     assert sum(s["steps"] for s in metadata["segments"]) == card["training"]["steps"]

@@ -45,13 +45,14 @@ class Augmenter:
     keep_aspect_prob: float = 0.4
     aspect_range: tuple[float, float] = (1.0, 16 / 9)  # width / height, drawn log-uniformly
     keep_short_side_prob: float = 0.5
-    short_side_range: tuple[int, int] = (208, 320)  # serving's default short side is 240
+    # Times the model's short side: 208-320 px for the 240 it is trained and served at.
+    short_side_scale: tuple[float, float] = (0.87, 1.33)
 
     def reframe(self, s: SceneArrays, short_side: int) -> tuple[SceneArrays, int]:
         """A random crop of the scene to another aspect ratio, and the short side to fit it
         to: (scene, short side)."""
         if self.rng.random() >= self.keep_short_side_prob:
-            short_side = int(self.rng.integers(*self.short_side_range, endpoint=True))
+            short_side = round(short_side * self.rng.uniform(*self.short_side_scale))
         if self.rng.random() < self.keep_aspect_prob:
             return s, short_side
         h, w = s.rgb.shape[:2]
