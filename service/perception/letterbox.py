@@ -69,12 +69,15 @@ class Letterbox:
         cls, width: int, height: int, short_side: int, stride: int = INPUT_STRIDE
     ) -> Letterbox:
         """The image at its own aspect ratio, its short side ``short_side`` (its long side at
-        most ``MAX_ASPECT`` times that), centred in an input padded up to a multiple of
-        ``stride``: what a model of dynamic input size is fed."""
+        most ``MAX_ASPECT`` times that), in an input padded up to a multiple of ``stride`` at
+        the bottom and right: what a model of dynamic input size is fed. Padding after the
+        image keeps it on the network's grid from its first pixel, so a wider frame of the same
+        scene gives the same features where they overlap (centred, a 2 px shift of a 16:9
+        frame moved the sample scene's masks to a mean IoU of 0.84 with the 4:3 answer's)."""
         scale = min(short_side / min(width, height), MAX_ASPECT * short_side / max(width, height))
         cw, ch = max(1, round(width * scale)), max(1, round(height * scale))
         iw, ih = -(-cw // stride) * stride, -(-ch // stride) * stride
-        return cls(width, height, iw, ih, cw, ch, (iw - cw) // 2, (ih - ch) // 2)
+        return cls(width, height, iw, ih, cw, ch, 0, 0)
 
     @property
     def padded(self) -> bool:
