@@ -159,3 +159,41 @@ def test_uploads_of_every_camera_answer_masks_at_their_own_size(
         ys, xs = np.nonzero(m)  # the mask lies in its box
         assert xs.min() >= x0 - 1 and xs.max() <= x1 + 1
         assert ys.min() >= y0 - 1 and ys.max() <= y1 + 1
+
+
+DYNAMIC_MODEL = Path(__file__).resolve().parent.parent / "models" / "mmrnet_lite0.onnx"
+
+
+def mask_iou_matrix(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    inter = np.einsum("ahw,bhw->ab", a.astype(np.float32), b.astype(np.float32))
+    union = a.sum((1, 2))[:, None] + b.sum((1, 2))[None] - inter
+    return inter / np.maximum(union, 1)
+
+
+def test_a_wider_frame_of_the_same_scene_gets_the_same_masks(
+    make_client, scene: tuple[np.ndarray, np.ndarray]
+) -> None:
+    """The sample scene padded to 16:9 (black bars on the right; depth there at the floor's
+    distance) and as it is, through the HTTP API of the dynamic-input model: the masks of the
+    4:3 answer are found again (mean best-match mask IoU >= 0.85; the letterboxing 0.4.2 gave
+    0.74)."""
+    if not DYNAMIC_MODEL.is_file():
+        pytest.fail(f"{DYNAMIC_MODEL} is missing: the dynamic-input model ships with the repo")
+    client = make_client(model_path=DYNAMIC_MODEL, safety_policy="mc")
+    rgb, depth = scene
+    h, w = rgb.shape[:2]
+    wide = round(h * 16 / 9)
+    rgb_wide = np.zeros((h, wide, 3), rgb.dtype)
+    rgb_wide[:, :w] = rgb
+    depth_wide = np.full((h, wide), depth.max(), depth.dtype)
+    depth_wide[:, :w] = depth
+    answers = []
+    for r, d in ((rgb, depth), (rgb_wide, depth_wide)):
+        response = client.post("/v1/segment", files=files_of(rgb=png_bytes(r), depth=png_bytes(d)))
+        assert response.status_code == 200, response.text
+        objects = response.json()["objects"]
+        assert objects, "the model found nothing"
+        answers.append(decode_rle([o["mask"] for o in objects]))
+    narrow, wide_masks = answers[0], answers[1][:, :, :w]
+    best = mask_iou_matrix(narrow, wide_masks).max(axis=1)
+    assert best.mean() >= 0.85, (best.round(2).tolist(), len(narrow), len(wide_masks))
