@@ -135,3 +135,23 @@ def test_every_command_builds_its_options_without_torch() -> None:
         "assert not heavy, heavy\n"
     )
     subprocess.run([sys.executable, "-c", code], check=True, cwd=REPO)
+
+
+def test_the_command_line_loads_on_a_serving_only_install() -> None:
+    """`mmrnet --help` (and so `mmrnet serve`) lists every command without the train extra's
+    packages, as the serving install and the Docker image have them (a command module that
+    imported tqdm at its top broke `mmrnet serve` there)."""
+    from service.cli import COMMANDS
+
+    blocked = ("torch", "torchvision", "pybullet", "onnx", "tqdm", "matplotlib", "sklearn")
+    code = (
+        "import sys\n"
+        f"sys.modules.update(dict.fromkeys({blocked!r}))\n"  # each import of them now fails
+        "from service.cli import main\n"
+        "main(['--help'])\n"
+    )
+    out = subprocess.run(
+        [sys.executable, "-c", code], cwd=REPO, capture_output=True, text=True, timeout=60
+    )
+    assert out.returncode == 0, out.stderr[-2000:]
+    assert all(name in out.stdout for name in COMMANDS), out.stdout

@@ -44,7 +44,6 @@ from urllib.parse import unquote
 import cv2
 import numpy as np
 from pycocotools import mask as mask_utils
-from tqdm import tqdm
 
 from model_export.labelling.geometry import segmentation_mask
 from model_export.labelling.job import (
@@ -226,6 +225,8 @@ def _join_images(
 def parse_export(source: Path, job: Path, frames: dict[str, Frame]) -> dict[int, Labelled]:
     """The export's frames with their masks, by tool image id. Raises ``LabellingError`` with
     every problem found (module docstring)."""
+    from tqdm import tqdm  # the train extra's: `mmrnet --help` loads without it
+
     coco = read_json(source)
     if not isinstance(coco, dict) or not all(
         isinstance(coco.get(k), list) for k in ("images", "annotations", "categories")
@@ -328,6 +329,8 @@ def depth_png_mm(frame: Frame) -> bytes:
 def write_split(
     root: Path, items: list[tuple[Labelled, str]], info: dict[str, Any], source: Path
 ) -> SplitSummary:
+    from tqdm import tqdm  # the train extra's: `mmrnet --help` loads without it
+
     for sub in ("rgb", "depth"):
         (root / sub).mkdir(parents=True)
     images, annotations = [], []

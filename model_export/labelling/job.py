@@ -32,7 +32,6 @@ from pathlib import Path, PurePosixPath
 from typing import Any
 
 from pycocotools import mask as mask_utils
-from tqdm import tqdm
 
 from model_export.labelling.geometry import (
     MIN_POLYGON_AREA,
@@ -171,6 +170,8 @@ def _write_job(
     min_area: float,
     tolerance: float,
 ) -> ExportSummary:
+    from tqdm import tqdm  # the train extra's: `mmrnet --help` loads without it
+
     (tmp / IMAGES).mkdir()
     (tmp / DEPTH).mkdir(parents=True)
     summary = ExportSummary()
