@@ -32,13 +32,8 @@ from service.inference.session import OnnxModel  # noqa: E402
 def scene_inputs(model: OnnxModel, data: Path, scenes: int) -> list[tuple[np.ndarray, np.ndarray]]:
     """The model's (rgb, depth) inputs for the first ``scenes`` scenes of ``data``."""
     info = model.info
-    dynamic = info.input_stride is not None
-    dataset = BinPickingDataset(
-        data,
-        (info.input_height, info.input_width),
-        limit=scenes,
-        short_side=info.short_side if dynamic else None,
-    )
+    size = (info.input_height, info.input_width)
+    dataset = BinPickingDataset(data, size, limit=scenes, short_side=info.dynamic_short_side)
     return [(s.rgb, s.depth[0]) for s in (dataset[i] for i in range(len(dataset)))]
 
 

@@ -67,12 +67,10 @@ def load_predictor(
         model, _ = load_checkpoint(checkpoint, test_time)
         c = model.config
         size = (c.input_height, c.input_width)
-        short_side = min(size) if c.dynamic_input else None
-        return TorchPredictor(model), size, short_side, str(checkpoint)
+        return TorchPredictor(model), size, c.short_side, str(checkpoint)
     predictor = OnnxPredictor(onnx, threads)
     info = predictor.model.info
-    short_side = info.short_side if info.input_stride is not None else None
-    return predictor, (info.input_height, info.input_width), short_side, str(onnx)
+    return predictor, (info.input_height, info.input_width), info.dynamic_short_side, str(onnx)
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:

@@ -141,9 +141,8 @@ def verify_parity(model: MMRNet, onnx_path: Path, data: Path, scenes: int) -> di
     """Largest onnxruntime-vs-eager differences over scenes x input conditions."""
     c = model.config
     eager, onnx = TorchPredictor(model), OnnxPredictor(onnx_path)
-    short_side = min(c.input_height, c.input_width) if c.dynamic_input else None
     dataset = BinPickingDataset(
-        data, (c.input_height, c.input_width), limit=scenes, short_side=short_side
+        data, (c.input_height, c.input_width), limit=scenes, short_side=c.short_side
     )
     worst = {"boxes_px": 0.0, "scores": 0.0, "masks": 0.0, "count_mismatches": 0}
     for i in range(len(dataset)):

@@ -68,6 +68,12 @@ class ModelConfig:
         return (Modality(self.variant),) if self.variant in MODALITIES else MODALITIES
 
     @property
+    def short_side(self) -> int | None:
+        """The short side a dynamic-input model is fed scenes at (the size it was trained at);
+        None for a fixed-input model, which letterboxes them."""
+        return min(self.input_height, self.input_width) if self.dynamic_input else None
+
+    @property
     def pretrained(self) -> bool:
         """Whether the trunks start from ImageNet weights (and have frozen BatchNorm)."""
         return self.trunk != "resnet"

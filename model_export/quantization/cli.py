@@ -31,6 +31,7 @@ import numpy as np
 
 from model_export.data.dataset import BinPickingDataset, Sample
 from model_export.export.card import write_card
+from model_export.model.config import ModelConfig
 from model_export.quantization.gate import GATE_SPLIT
 from service.contract import CONDITIONS
 from service.inference.provenance import file_sha256
@@ -89,7 +90,7 @@ def run(args: argparse.Namespace) -> int:
     start = time.perf_counter()
     size = input_size(float_card)
     # A dynamic-input model is calibrated on scenes at their own shape, as it is served.
-    short_side = min(size) if float_card["model"].get("dynamic_input") else None
+    short_side = ModelConfig(**float_card["model"]).short_side
     splits = [
         BinPickingDataset(d, size, limit=args.calibration_scenes, short_side=short_side)
         for d in args.calibration

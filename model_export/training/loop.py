@@ -223,7 +223,7 @@ class Trainer:
         from tqdm import tqdm
 
         s, sch = self.s, self.s.schedule
-        short_side = min(s.size) if self.config.dynamic_input else None
+        short_side = self.config.short_side
         data = AugmentedView(s.data, s.size, s.seed + self.step, s.limit, short_side)
         if s.replay is not None and self.world.distributed:
             raise ValueError("--replay is not supported under torchrun yet")

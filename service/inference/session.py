@@ -61,6 +61,11 @@ class ModelInfo:
         """The short side the model was trained at: a dynamic-input model's default."""
         return min(self.input_height, self.input_width)
 
+    @property
+    def dynamic_short_side(self) -> int | None:
+        """``short_side`` for a dynamic-input model, None for a fixed-input one (letterboxed)."""
+        return self.short_side if self.input_stride is not None else None
+
     def letterbox(self, width: int, height: int, short_side: int | None = None) -> Letterbox:
         """How a ``width`` x ``height`` upload maps into this model's input: at its own aspect
         ratio with ``short_side`` (default ``self.short_side``) for a dynamic-input model, else
