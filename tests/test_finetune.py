@@ -12,6 +12,7 @@ import pytest
 torch = pytest.importorskip("torch")
 
 from model_export.training.loop import replay_mix  # noqa: E402
+from model_export.training.schedule import train_settings  # noqa: E402
 
 SAMPLE = Path(__file__).parent / "data" / "sample"
 
@@ -25,6 +26,19 @@ def test_replay_mix_draws_the_replayed_share() -> None:
     assert abs(replayed - 0.3) < 0.03
     # Each set's scenes uniformly within it: every cell frame is drawn.
     assert {d for d in draws if d < 100} == set(cell)
+
+
+def test_finetune_profile_ema_forgets_the_warm_start() -> None:
+    def ema_decay(**kwargs: object) -> float:
+        paths = {"data": Path("cell"), "out": Path("run"), "command": "mmrnet train"}
+        return train_settings(**paths, **kwargs).schedule.ema_decay  # type: ignore[arg-type]
+
+    finetune = train_settings(data=Path("c"), out=Path("r"), command="", profile="finetune")
+    # What is left of the warm start in the EMA when the schedule ends.
+    assert finetune.schedule.ema_decay**finetune.schedule.steps < 0.05
+    assert ema_decay(profile="cpu") == 0.999
+    assert ema_decay(profile="finetune", ema_decay=0.9) == 0.9
+    assert finetune.record()["ema_decay"] == finetune.schedule.ema_decay
 
 
 @pytest.mark.slow

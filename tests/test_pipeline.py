@@ -17,11 +17,12 @@ pytest.importorskip("pybullet")
 from model_export.checkpoint.load import load_checkpoint  # noqa: E402
 from model_export.checkpoint.meta import read_checkpoint  # noqa: E402
 from model_export.data.dataset import BinPickingDataset  # noqa: E402
-from model_export.evaluation.metrics import presence_of  # noqa: E402
+from model_export.evaluation.metrics import FrameGuard, presence_of  # noqa: E402
 from model_export.evaluation.predict import OnnxPredictor, TorchPredictor  # noqa: E402
 from model_export.export.graph import export_onnx  # noqa: E402
 from service.cli import main  # noqa: E402
 from service.contract import CONDITIONS, Condition  # noqa: E402
+from service.perception.risk import FEATURES, RiskModel  # noqa: E402
 
 SIZE = "96x128"
 PARITY_THRESHOLD = 0.01  # low, so that even the barely trained model's RGB-off pass detects
@@ -170,3 +171,31 @@ def test_eval_writes_report_and_updates_the_card(trained: dict[str, Path]) -> No
     assert evaluated["evaluation"]["splits"]["train"]["num_scenes"] == 4
     assert evaluated["evaluation"]["model_sha256"] == evaluated["sha256"]
     assert "## Evaluation" in card.with_suffix(".md").read_text()
+
+
+def test_frame_guard_counts_the_frames_below_its_threshold() -> None:
+    guard = FrameGuard.measure(0.5, [0.4, 0.5, 0.6, 0.2])
+    assert (guard.frames, guard.guarded) == (4, 0.5)  # 0.5 itself passes, as in the service
+    assert FrameGuard.measure(0.5, []).guarded is None  # no frame with detections
+
+
+@pytest.mark.parametrize(("image_mc_threshold", "guarded"), [(0.0, 0.0), (1.01, 1.0)])
+def test_eval_measures_the_frame_guard_of_the_risk_model_beside_the_onnx(
+    trained: dict[str, Path], image_mc_threshold: float, guarded: float
+) -> None:
+    root = trained["root"] / f"guard-{image_mc_threshold}"
+    root.mkdir()
+    onnx = root / "model.onnx"
+    onnx.symlink_to(trained["onnx"])
+    # No trees: only the frame guard matters here.
+    risk = RiskModel(FEATURES, 0.0, 1.0, (), np.array([0.0, 1.0]), np.array([0.0, 1.0]), 0.5, {},
+                     image_mc_threshold=image_mc_threshold)  # fmt: skip
+    (root / "model.risk.json").write_text(json.dumps(risk.to_json()))
+    args = ["--onnx", str(onnx), "--data", str(trained["data"]), "--out", str(root / "eval")]
+    # At the parity threshold the barely trained model detects in every frame.
+    assert main(["eval", *args, "--score-threshold", str(PARITY_THRESHOLD)]) == 0
+    report = json.loads((root / "eval" / "eval.json").read_text())
+    frame_guard = report["splits"]["train"]["frame_guard"]
+    assert frame_guard == {"image_mc_threshold": image_mc_threshold, "frames": 4,
+                           "guarded": guarded}  # fmt: skip
+    assert f"below {image_mc_threshold:.3f}" in (root / "eval" / "eval.md").read_text()

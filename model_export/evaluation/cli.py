@@ -32,9 +32,12 @@ REPORT = """\
 Command: `{command}`. MC uses detections with score >= {score_threshold}. AP is COCO \
 AP@[.5:.95] x100 (pycocotools).
 
-| split | scenes | box AP {fused} | {mask_ap_columns} | image MC box | image MC mask |
-|---|---|---|{mask_ap_rules}---|---|
+| split | scenes | box AP {fused} | {mask_ap_columns} | image MC box | image MC mask | \
+frames guarded |
+|---|---|---|{mask_ap_rules}---|---|---|
 {split_rows}
+
+{guard_note}
 
 ## MC score (x100) per material, fused detections matched to ground truth (IoU >= 0.5)
 
@@ -42,7 +45,7 @@ AP@[.5:.95] x100 (pycocotools).
 |---|---|---|---|---|{modality_rules}
 {material_rows}
 """
-SPLIT_ROW = "| {name} | {scenes} | {box_ap} | {mask_aps} | {image_box} | {image_mask} |"
+SPLIT_ROW = "| {name} | {scenes} | {box_ap} | {mask_aps} | {image_box} | {image_mask} | {guarded} |"
 MATERIAL_ROW = "| {name} | {material} | {objects} | {box} | {mask} | {per_modality} |"
 
 
@@ -94,6 +97,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="feed a dynamic-input model scenes at their own aspect ratio with this short side "
         "(default: the size it was trained at); a fixed-input model is always letterboxed",
     )
+    parser.add_argument(
+        "--risk",
+        type=Path,
+        help="a pick-risk model whose frame guard to measure (default: the --onnx model's "
+        "<stem>.risk.json, if there)",
+    )
     parser.add_argument("--card", type=Path, help="model card JSON to write the metrics into")
     parser.add_argument("--threads", type=int, default=2, help="CPU threads for inference")
     add_test_time_arguments(parser)
@@ -110,11 +119,18 @@ def run(args: argparse.Namespace) -> int:
                 "model of dynamic input size"
             )
         short_side = args.short_side
+    image_mc_threshold = frame_guard_threshold(args.risk, args.onnx)
     args.out.mkdir(parents=True, exist_ok=True)
     splits = {}
     for root in args.data:
         dataset = BinPickingDataset(root, size, limit=args.limit, short_side=short_side)
-        ev = evaluate_split(predictor, dataset, root.name, args.score_threshold)
+        ev = evaluate_split(
+            predictor,
+            dataset,
+            root.name,
+            args.score_threshold,
+            image_mc_threshold=image_mc_threshold,
+        )
         splits[root.name] = ev.summary
         detections = [asdict(r) for r in ev.detections]
         (args.out / f"detections_{root.name}.json").write_text(json.dumps(detections))
@@ -139,6 +155,17 @@ def run(args: argparse.Namespace) -> int:
     return 0
 
 
+def frame_guard_threshold(risk: Path | None, onnx: Path | None) -> float | None:
+    """The image mask MC below which the pick-risk model stops a frame: ``risk``'s, else that
+    of the risk model beside ``onnx`` (as the service finds it), else None (not measured)."""
+    from service.perception.risk import RiskModel
+
+    if risk is None and onnx is not None:
+        beside = onnx.with_name(f"{onnx.stem}.risk.json")
+        risk = beside if beside.exists() else None
+    return None if risk is None else RiskModel.load(risk).image_mc_threshold
+
+
 def _fmt(value: float | None, scale: float = 1.0) -> str:
     return "n/a" if value is None else f"{value * scale:.1f}"
 
@@ -152,9 +179,11 @@ def render_markdown(report: EvalReport) -> str:
             mask_aps=" | ".join(f"{r.ap[c].mask_ap:.1f}" for c in CONDITIONS),
             image_box=_fmt(r.mc.image_box, 100),
             image_mask=_fmt(r.mc.image_mask, 100),
+            guarded=_fmt(r.frame_guard and r.frame_guard.guarded, 100),
         )
         for name, r in report.splits.items()
     ]
+    thresholds = {r.frame_guard.image_mc_threshold for r in report.splits.values() if r.frame_guard}
     material_rows = [
         MATERIAL_ROW.format(
             name=name,
@@ -171,6 +200,13 @@ def render_markdown(report: EvalReport) -> str:
         model=report.model,
         command=report.command,
         score_threshold=report.score_threshold,
+        guard_note=(
+            f"Frames guarded: the share (%) of frames with fused detections whose image mask MC "
+            f"is below {thresholds.pop():.3f}, where the pick-risk model's frame guard blocks "
+            "every pick."
+            if thresholds
+            else "Frames guarded: not measured (no pick-risk model)."
+        ),
         fused=Condition.FUSED.label,
         mask_ap_columns=" | ".join(f"mask AP {c.label}" for c in CONDITIONS),
         mask_ap_rules="---|" * len(CONDITIONS),

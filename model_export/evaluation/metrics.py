@@ -84,12 +84,30 @@ class MCSummary(MCBlock):
 
 
 @dataclass
+class FrameGuard:
+    """How a pick-risk model's frame guard treats a split: the frames with fused detections,
+    and the share of them whose image mask MC is below its threshold (every pick blocked)."""
+
+    image_mc_threshold: float
+    frames: int
+    guarded: float | None
+
+    @classmethod
+    def measure(cls, image_mc_threshold: float, image_mask_mc: list[float]) -> FrameGuard:
+        values = np.asarray(image_mask_mc, float)
+        guarded = round(float((values < image_mc_threshold).mean()), 4) if len(values) else None
+        return cls(image_mc_threshold, len(values), guarded)
+
+
+@dataclass
 class SplitSummary:
-    """What one split measured: AP per condition and the MC summary."""
+    """What one split measured: AP per condition, the MC summary and, given a pick-risk
+    model's threshold, its frame guard."""
 
     num_scenes: int
     ap: dict[Condition, APScores]
     mc: MCSummary
+    frame_guard: FrameGuard | None = None
 
 
 @dataclass
@@ -200,13 +218,15 @@ def evaluate_split(
     name: str,
     score_threshold: float,
     progress: bool = True,
+    image_mc_threshold: float | None = None,
 ) -> SplitEvaluation:
     """AP under every condition and MC scores of the fused detections, in one pass over a split.
 
     With both inputs present, a unimodal pass *is* the fused pass under that condition (same
     graph, same presence), so one call per scene gives all three conditions. Detections below
     ``score_threshold`` take no part in MC, as in the service; AP uses all detections the
-    model returns.
+    model returns. ``image_mc_threshold`` (a pick-risk model's frame guard) adds the share of
+    frames the guard would stop.
     """
     from tqdm import tqdm
 
@@ -235,7 +255,12 @@ def evaluate_split(
                 image_mc[kind].append(value)
         records += _records(sample.image_id, fused, scores, gt_by_image[sample.image_id])
     ap = {c: coco_ap(dataset, results[c]) for c in CONDITIONS}
-    summary = SplitSummary(len(dataset), ap, summarize_mc(records, image_mc))
+    guard = (
+        None
+        if image_mc_threshold is None
+        else FrameGuard.measure(image_mc_threshold, image_mc["mask"])
+    )
+    summary = SplitSummary(len(dataset), ap, summarize_mc(records, image_mc), guard)
     return SplitEvaluation(name, summary, records)
 
 

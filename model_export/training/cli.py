@@ -14,7 +14,6 @@ from pathlib import Path
 
 from model_export.training.schedule import (
     CONDITION_PROBS,
-    EMA_DECAY,
     PROFILES,
     SIZE,
     TRUNK,
@@ -97,8 +96,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--ema-decay",
         type=float,
-        default=EMA_DECAY,
-        help="decay of the weight EMA that validation reports and export ships",
+        help="decay of the weight EMA that validation reports and export ships "
+        "(default: the profile's)",
     )
     parser.add_argument(
         "--time-budget", type=float, help="stop (with a checkpoint) after this many minutes"

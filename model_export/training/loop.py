@@ -167,7 +167,7 @@ class Trainer:
         # scratch gain from it; the log keeps the raw weights' AP beside it).
         self.ema = torch.optim.swa_utils.AveragedModel(
             self.model,
-            multi_avg_fn=torch.optim.swa_utils.get_ema_multi_avg_fn(settings.ema_decay),
+            multi_avg_fn=torch.optim.swa_utils.get_ema_multi_avg_fn(settings.schedule.ema_decay),
             use_buffers=True,
         )
         self.optimizer = torch.optim.AdamW(

@@ -24,6 +24,7 @@ class Profile:
     val_scenes: int
     checkpoint_every: int
     loader_workers: int
+    ema_decay: float = 0.999  # of the weight EMA that validation reports and export ships
 
 
 PROFILES = {
@@ -33,14 +34,16 @@ PROFILES = {
     "gpu": Profile(30000, 8, 6e-4, 1000, 2000, 100, 500, 6),
     # A warm-started model on a cell's few hundred labelled frames (docs/cell.md): short, at a
     # tenth of the cpu profile's rate, validated often on the cell's held-out frames.
-    "finetune": Profile(800, 2, 1e-4, 50, 100, 50, 100, 1),
+    # Its EMA forgets faster: at 0.999, 45% of the EMA after 800 steps is still the warm start
+    # (0.999^800), which held a cell's held-out fused mask AP 1-2 points under the raw
+    # weights' (runs of 0.4.2 on simulated cell 1, docs/cell.md).
+    "finetune": Profile(800, 2, 1e-4, 50, 100, 50, 100, 1, ema_decay=0.995),
     # A few iterations on tiny scenes: what CI runs.
     "tiny": Profile(6, 2, 3e-4, 2, 3, 2, 3, 0),
 }
 # Dynamic-ensemble draw probabilities, in the order of service.contract.CONDITIONS.
 CONDITION_PROBS = (1 / 3, 1 / 3, 1 / 3)
 SIZE = (240, 320)
-EMA_DECAY = 0.999
 TRUNK = "efficientnet_lite0"  # a fresh model's trunk (model.config.TRUNKS)
 
 
@@ -62,7 +65,6 @@ class TrainSettings:
     time_budget_s: float | None
     command: str
     init_from: Path | None = None
-    ema_decay: float = EMA_DECAY
     trunk: str = TRUNK
     replay: Path | None = None  # scenes mixed in (fine-tuning: what the model already knew)
     replay_fraction: float = 0.5
@@ -96,14 +98,14 @@ def train_settings(
     limit: int | None = None,
     time_budget_s: float | None = None,
     init_from: Path | None = None,
-    ema_decay: float = EMA_DECAY,
+    ema_decay: float | None = None,
     trunk: str = TRUNK,
     replay: Path | None = None,
     replay_fraction: float = 0.5,
 ) -> TrainSettings:
-    """Settings on ``profile``'s schedule, its steps, batch size and peak rate overridden where
-    given (warm-up then at most a tenth of the steps). ``command``: the ``mmrnet train``
-    command line that asks for them, recorded in the run and the model card."""
+    """Settings on ``profile``'s schedule, its steps, batch size, peak rate and EMA decay
+    overridden where given (warm-up then at most a tenth of the steps). ``command``: the
+    ``mmrnet train`` command line that asks for them, recorded in the run and the model card."""
     base = PROFILES[profile]
     steps = steps or base.steps
     schedule = replace(
@@ -112,6 +114,7 @@ def train_settings(
         batch_size=batch_size or base.batch_size,
         lr=lr or base.lr,
         warmup=min(base.warmup, max(steps // 10, 1)),
+        ema_decay=ema_decay or base.ema_decay,
     )
     return TrainSettings(
         data=data,
@@ -130,7 +133,6 @@ def train_settings(
         time_budget_s=time_budget_s,
         command=command,
         init_from=init_from,
-        ema_decay=ema_decay,
         trunk=trunk,
         replay=replay,
         replay_fraction=replay_fraction,
