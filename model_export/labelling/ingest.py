@@ -98,7 +98,9 @@ class Labelled:
 
 
 @dataclass
-class SplitSummary:
+class ImportedSplit:
+    """What label-import wrote to one side (train or held-out)."""
+
     frames: int = 0
     scenes: int = 0
     objects: int = 0
@@ -106,7 +108,7 @@ class SplitSummary:
 
 @dataclass
 class ImportSummary:
-    splits: dict[str, SplitSummary]
+    splits: dict[str, ImportedSplit]
     unlabelled: int  # job frames the export does not list
     empty: int  # frames the labeller left without objects (kept: an empty bin is a scene)
 
@@ -328,7 +330,7 @@ def depth_png_mm(frame: Frame) -> bytes:
 
 def write_split(
     root: Path, items: list[tuple[Labelled, str]], info: dict[str, Any], source: Path
-) -> SplitSummary:
+) -> ImportedSplit:
     from tqdm import tqdm  # the train extra's: `mmrnet --help` loads without it
 
     for sub in ("rgb", "depth"):
@@ -378,7 +380,7 @@ def write_split(
         "categories": [{"id": 1, "name": "object"}],
     }
     (root / "annotations.json").write_text(json.dumps(coco, indent=1), encoding="utf-8")
-    return SplitSummary(
+    return ImportedSplit(
         frames=len(images), scenes=len({s for _, s in items}), objects=len(annotations)
     )
 
