@@ -10,7 +10,7 @@ from pathlib import Path
 
 import pytest
 
-from model_export.release.subsets import scene_of, split_scenes, write_subset
+from model_export.data.subsets import scene_of, split_scenes, write_subset
 
 REPO = Path(__file__).resolve().parent.parent
 SAMPLE = REPO / "tests" / "data" / "sample"
@@ -44,6 +44,26 @@ def test_the_risks_halves_split_by_scene(tmp_path: Path) -> None:
     assert scenes[0] and scenes[1] and not scenes[0] & scenes[1]
     assert len(scenes[0] | scenes[1]) == 4
     assert (fit / "rgb.png").exists() or any((fit / p).exists() for p in ("rgb", "depth"))
+
+
+def test_subset_takes_a_scene_range_of_a_split(tmp_path: Path) -> None:
+    from model_export.data.dataset import BinPickingDataset
+    from service.cli import main
+
+    cell = cell_split(tmp_path, "cell", 6)
+    out = tmp_path / "heldout"
+    assert main(["subset", "--data", str(cell), "--scenes", "2:5", "--out", str(out)]) == 0
+    coco = json.loads((out / "annotations.json").read_text())
+    assert [im["id"] for im in coco["images"]] == [2, 3, 4]
+    assert {a["image_id"] for a in coco["annotations"]} == {2, 3, 4}
+    assert coco["info"]["num_scenes"] == 3
+    assert len(BinPickingDataset(out, (240, 320))) == 3  # its images resolve through the links
+    with pytest.raises(SystemExit, match="exists"):
+        main(["subset", "--data", str(cell), "--scenes", ":2", "--out", str(out)])
+    with pytest.raises(SystemExit, match="no scenes"):
+        main(["subset", "--data", str(cell), "--scenes", "6:", "--out", str(tmp_path / "none")])
+    with pytest.raises(SystemExit):  # argparse: exit status 2, the error names the range
+        main(["subset", "--data", str(cell), "--scenes", "200", "--out", str(tmp_path / "x")])
 
 
 @pytest.mark.slow

@@ -57,8 +57,13 @@ class Augmenter:
             return s, short_side
         h, w = s.rgb.shape[:2]
         aspect = float(np.exp(self.rng.uniform(*np.log(self.aspect_range))))
-        ch, cw = (min(h, round(w / aspect)), w) if aspect >= w / h else (h, min(w, round(h * aspect)))
-        y, x = int(self.rng.integers(0, h - ch, endpoint=True)), int(self.rng.integers(0, w - cw, endpoint=True))
+        ch, cw = (
+            (min(h, round(w / aspect)), w) if aspect >= w / h else (h, min(w, round(h * aspect)))
+        )
+        y, x = (
+            int(self.rng.integers(0, h - ch, endpoint=True)),
+            int(self.rng.integers(0, w - cw, endpoint=True)),
+        )
         rows, cols = slice(y, y + ch), slice(x, x + cw)
         return (
             replace(

@@ -27,8 +27,8 @@ import shutil
 from pathlib import Path
 from typing import Any
 
+from model_export.data.subsets import split_scenes
 from model_export.export.card import write_card
-from model_export.release.subsets import split_scenes
 from service.cli import main as mmrnet  # each step is one of the project's own commands
 
 REFUSED = 3  # exit status of a candidate that is not better than the baseline
