@@ -6,13 +6,14 @@ import json
 import subprocess
 import sys
 from pathlib import Path
+from typing import Any
 
 import pytest
 
 torch = pytest.importorskip("torch")
 
 from model_export.training.loop import replay_mix  # noqa: E402
-from model_export.training.schedule import train_settings  # noqa: E402
+from model_export.training.schedule import TrainSettings, train_settings  # noqa: E402
 
 SAMPLE = Path(__file__).parent / "data" / "sample"
 
@@ -29,16 +30,15 @@ def test_replay_mix_draws_the_replayed_share() -> None:
 
 
 def test_finetune_profile_ema_forgets_the_warm_start() -> None:
-    def ema_decay(**kwargs: object) -> float:
-        paths = {"data": Path("cell"), "out": Path("run"), "command": "mmrnet train"}
-        return train_settings(**paths, **kwargs).schedule.ema_decay  # type: ignore[arg-type]
+    def settings(**kwargs: Any) -> TrainSettings:
+        return train_settings(data=Path("cell"), out=Path("run"), command="mmrnet train", **kwargs)
 
-    finetune = train_settings(data=Path("c"), out=Path("r"), command="", profile="finetune")
+    finetune = settings(profile="finetune").schedule
     # What is left of the warm start in the EMA when the schedule ends.
-    assert finetune.schedule.ema_decay**finetune.schedule.steps < 0.05
-    assert ema_decay(profile="cpu") == 0.999
-    assert ema_decay(profile="finetune", ema_decay=0.9) == 0.9
-    assert finetune.record()["ema_decay"] == finetune.schedule.ema_decay
+    assert finetune.ema_decay**finetune.steps < 0.05
+    assert settings(profile="cpu").schedule.ema_decay == 0.999
+    assert settings(profile="finetune", ema_decay=0.9).schedule.ema_decay == 0.9
+    assert settings(profile="finetune").record()["ema_decay"] == finetune.ema_decay
 
 
 @pytest.mark.slow
