@@ -14,8 +14,10 @@ REPO = Path(__file__).resolve().parent.parent
 SEGMENTS = [
     {"command": "mmrnet train --steps 4000", "data": "data/train", "data_seed": 0, "steps": 4000,
      "batch_size": 2, "peak_lr": 3e-4, "wall_time_s": 3600, "hardware": "CPU, 2 threads"},
-    {"command": "mmrnet train --init-from a.onnx", "data": "data/train", "data_seed": 1,
-     "steps": 2000, "batch_size": 8, "peak_lr": 6e-4, "wall_time_s": 600, "hardware": "H100"},
+    {"command": "mmrnet train --init-from a.onnx --steps 3000 --resume", "data": "data/train",
+     "data_seed": 1, "steps": 2000, "batch_size": 8, "peak_lr": 6e-4, "wall_time_s": 600,
+     "hardware": "H100",
+     "resumes": [{"command": "mmrnet train --init-from a.onnx --steps 1500", "step": 1200}]},
 ]  # fmt: skip
 
 
@@ -49,6 +51,11 @@ def test_the_card_records_and_renders_every_segment(tmp_path: Path) -> None:
     segments = md.split("## Training segments")[1].split("##")[0]
     assert "| 1 | 4000 | 2 | 0.0003 | data/train (seed 0) | 1.00 h | CPU, 2 threads |" in segments
     assert "| 2 | 2000 | 8 | 0.0006 | data/train (seed 1) | 0.17 h | H100 |" in segments
+    # A segment resumed with a longer schedule names both commands, in order.
+    assert (
+        "`mmrnet train --init-from a.onnx --steps 1500` (to step 1200), then "
+        "`mmrnet train --init-from a.onnx --steps 3000 --resume` |"
+    ) in segments
     assert "Total: 6000 steps in 1.17 h." in segments
     assert "Not evaluated yet." in md
 

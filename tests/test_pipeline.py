@@ -64,6 +64,11 @@ def test_resume_continues_from_the_checkpoint(trained: dict[str, Path]) -> None:
                  "--size", SIZE, "--steps", "42", "--resume"]) == 0  # fmt: skip
     _, meta = load_checkpoint(run / "last.pt")
     assert meta["step"] == 42
+    # One segment, resumed with a longer schedule: the card keeps what ran before, and how.
+    (segment,) = read_checkpoint(run / "last.pt")["segments"]
+    assert segment["steps"] == 42 and "--resume" in segment["command"]
+    (resume,) = segment["resumes"]
+    assert resume["step"] == 40 and "--steps 40" in resume["command"]
 
 
 def test_export_writes_card_and_metadata(trained: dict[str, Path]) -> None:

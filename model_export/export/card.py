@@ -72,7 +72,7 @@ SEGMENTS = """\
 Total: {steps} steps in {hours:.2f} h."""
 SEGMENT_ROW = (
     "| {index} | {steps} | {batch_size} | {peak_lr} | {data} (seed {data_seed}) | {hours:.2f} h "
-    "| {hardware} | `{command}` |"
+    "| {hardware} | {command} |"
 )
 EVALUATION = """\
 Command: `{command}`
@@ -401,13 +401,19 @@ def _segments_md(segments: list[dict[str, Any]]) -> str:
             **{k: _cell(s.get(k)) for k in ("steps", "batch_size", "peak_lr", "data", "data_seed")},
             hours=(s.get("wall_time_s") or 0) / 3600,
             hardware=_cell(s.get("hardware")),
-            command=s.get("command"),
+            command=_commands_cell(s),
         )
         for i, s in enumerate(segments, 1)
     )
     steps = sum(s.get("steps") or 0 for s in segments)
     hours = sum(s.get("wall_time_s") or 0 for s in segments) / 3600
     return SEGMENTS.format(rows=rows, steps=steps, hours=hours)
+
+
+def _commands_cell(segment: dict[str, Any]) -> str:
+    """A segment's command, after those of the runs it was resumed from (up to their step)."""
+    earlier = [f"`{r['command']}` (to step {r['step']}), then " for r in segment.get("resumes", [])]
+    return "".join(earlier) + f"`{segment.get('command')}`"
 
 
 def _cell(value: Any) -> Any:

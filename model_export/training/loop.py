@@ -146,6 +146,8 @@ class Trainer:
         torch.manual_seed(settings.seed)
         # Earlier segments of this model's schedule (across runs and machines), then this one.
         self.prior_segments: list[dict[str, Any]] = []
+        # The runs this segment was resumed from: (their command, the step they stopped at).
+        self.resumes: list[dict[str, Any]] = []
         if settings.init_from is not None:
             state_dict, config, metadata = load_init_weights(settings.init_from)
             # The warm start's architecture, at this run's input size.
@@ -410,6 +412,7 @@ class Trainer:
             "wall_time_s": round(self.elapsed_s - self.segment_start_elapsed),
             "hardware": hardware_description(self.device),
             "world_size": self.world.size,
+            "resumes": self.resumes,
         }
         return [*self.prior_segments, current]
 
@@ -423,6 +426,11 @@ class Trainer:
         self.step = state["step"]
         self.elapsed_s = state["elapsed_s"]
         current = state.get("segments", [{}])[-1]
+        # A resumed run may change the schedule (--steps, --time-budget): keep what ran before.
+        self.resumes = [
+            *current.get("resumes", []),
+            {"command": current.get("command"), "step": self.step},
+        ]
         self.segment_start_step = self.step - current.get("steps", self.step)
         self.segment_start_elapsed = self.elapsed_s - current.get("wall_time_s", self.elapsed_s)
         self.condition_rng.bit_generator.state = state["condition_rng"]
