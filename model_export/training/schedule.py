@@ -35,8 +35,8 @@ PROFILES = {
     # A warm-started model on a cell's few hundred labelled frames (docs/cell.md): short, at a
     # tenth of the cpu profile's rate, validated often on the cell's held-out frames.
     # Its EMA forgets faster: at 0.999, 45% of the EMA after 800 steps is still the warm start
-    # (0.999^800), which held a cell's held-out fused mask AP 1-2 points under the raw
-    # weights' (runs of 0.4.2 on simulated cell 1, docs/cell.md).
+    # (0.999^800), which held a cell's held-out fused mask AP 1-2.5 points under the raw
+    # weights' until the rate had decayed (0.4.2 on simulated cell 1, docs/cell.md).
     "finetune": Profile(800, 2, 1e-4, 50, 100, 50, 100, 1, ema_decay=0.995),
     # A few iterations on tiny scenes: what CI runs.
     "tiny": Profile(6, 2, 3e-4, 2, 3, 2, 3, 0),
