@@ -25,6 +25,7 @@ from model_export.evaluation.predict import OnnxPredictor, TorchPredictor
 from model_export.export.card import file_sha256, write_card
 from model_export.quantization.gate import gate_record
 from service.contract import CONDITIONS, MODALITIES, Condition
+from service.perception.risk import RiskModel
 
 REPORT = """\
 # Evaluation of `{model}`
@@ -158,8 +159,6 @@ def run(args: argparse.Namespace) -> int:
 def frame_guard_threshold(risk: Path | None, onnx: Path | None) -> float | None:
     """The image mask MC below which the pick-risk model stops a frame: ``risk``'s, else that
     of the risk model beside ``onnx`` (as the service finds it), else None (not measured)."""
-    from service.perception.risk import RiskModel
-
     if risk is None and onnx is not None:
         beside = onnx.with_name(f"{onnx.stem}.risk.json")
         risk = beside if beside.exists() else None
