@@ -9,6 +9,8 @@ from typing import Literal
 from pydantic import AnyHttpUrl, Field, SecretStr, model_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
+from service.perception.risk import risk_path_beside
+
 REPO_ROOT = Path(__file__).resolve().parent.parent
 DEFAULT_MODEL_PATH = REPO_ROOT / "models" / "mmrnet_default.onnx"
 
@@ -64,7 +66,7 @@ class Settings(BaseSettings):
     @property
     def resolved_risk_path(self) -> Path:
         """Where the risk model is read from."""
-        return self.risk_path or self.model_path.with_name(f"{self.model_path.stem}.risk.json")
+        return self.risk_path or risk_path_beside(self.model_path)
 
     # --- depth input --------------------------------------------------------------------
     depth_png_scale_m: float = Field(0.001, gt=0)  # metres per unit of a 16-bit PNG (mm)

@@ -25,7 +25,7 @@ from model_export.evaluation.predict import OnnxPredictor, TorchPredictor
 from model_export.export.card import file_sha256, write_card
 from model_export.quantization.gate import gate_record
 from service.contract import CONDITIONS, MODALITIES, Condition
-from service.perception.risk import RiskModel
+from service.perception.risk import RiskModel, risk_path_beside
 
 REPORT = """\
 # Evaluation of `{model}`
@@ -160,7 +160,7 @@ def frame_guard_threshold(risk: Path | None, onnx: Path | None) -> float | None:
     """The image mask MC below which the pick-risk model stops a frame: ``risk``'s, else that
     of the risk model beside ``onnx`` (as the service finds it), else None (not measured)."""
     if risk is None and onnx is not None:
-        beside = onnx.with_name(f"{onnx.stem}.risk.json")
+        beside = risk_path_beside(onnx)
         risk = beside if beside.exists() else None
     return None if risk is None else RiskModel.load(risk).image_mc_threshold
 

@@ -28,7 +28,7 @@ from model_export.risk.collect import Evidence, collect
 from model_export.risk.silent_faults import HELD_OUT_OF_RISK_FIT, FaultMix
 from service.dataplane.safety import risk_reasons
 from service.inference.provenance import file_sha256
-from service.perception.risk import FEATURES, RiskModel
+from service.perception.risk import FEATURES, RiskModel, risk_path_beside
 
 RULE = (
     "a frame guard at the image mask MC below which {false_alarm:.0%} of {split}'s clean frames "
@@ -166,7 +166,7 @@ def run(args: argparse.Namespace) -> int:
         clean=~fit_evidence.faulted,
     )
     oof_unsafe = policy_flags(risk_model, fit_evidence.features, oof_risk)
-    out = args.out or args.onnx.with_name(f"{args.onnx.stem}.risk.json")
+    out = args.out or risk_path_beside(args.onnx)
     out.write_text(json.dumps(risk_model.to_json(), indent=1) + "\n")
     print(
         f"wrote {out} (unsafe: risk >= {risk_model.threshold:.3f}, or a frame with image mask MC "

@@ -59,6 +59,11 @@ BORDER_PX = 2.0
 TREE_ARRAYS = ("feature", "threshold", "left", "right", "value")
 
 
+def risk_path_beside(model_path: Path) -> Path:
+    """Where a model's pick-risk model lies by default: ``<model stem>.risk.json`` beside it."""
+    return model_path.with_name(f"{model_path.stem}.risk.json")
+
+
 def risk_features(
     *,
     scores: np.ndarray,
