@@ -4,6 +4,7 @@ them to depth, and export folds the frozen BatchNorm into the convolutions."""
 from __future__ import annotations
 
 import copy
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -113,3 +114,39 @@ def test_fold_batchnorm_keeps_the_outputs_and_leaves_no_norm() -> None:
         a, b = model.backbones["rgb"](x), folded.backbones["rgb"](x)
     for k in a:
         assert torch.allclose(a[k], b[k], atol=1e-4)
+
+
+def test_affine_trunk_norm_trains_scale_and_shift_and_still_folds() -> None:
+    """``trunk_norm="affine"``: BatchNorm's scale and shift get gradients (the frozen stem's
+    stay frozen), its statistics stay ImageNet's, the state dict keeps its names, and export
+    folds the trained affine exactly."""
+    config = ModelConfig(
+        trunk="efficientnet_lite0", fpn_norm="none", dynamic_input=True, trunk_norm="affine"
+    )
+    model = build_model(config, imagenet=True)
+    frozen_names = set(build_model(replace(config, trunk_norm="frozen")).state_dict())
+    assert set(model.state_dict()) == frozen_names
+    rgb = model.backbones["rgb"]
+    bn = rgb.blocks[1].project[2]
+    assert bn.weight.requires_grad and bn.bias.requires_grad
+    assert not bn.running_mean.requires_grad
+    assert not rgb.stem[2].weight.requires_grad
+    sum(f.sum() for f in rgb(torch.randn(1, 3, 64, 96)).values()).backward()
+    assert bn.weight.grad is not None and bn.weight.grad.abs().sum() > 0
+    with torch.no_grad():
+        bn.bias.add_(0.5)  # a trained shift, which folding must carry
+    model.eval()
+    folded = fold_batchnorm(copy.deepcopy(model))
+    x = torch.randn(1, 3, 64, 96)
+    with torch.no_grad():
+        a, b = model.backbones["rgb"](x), folded.backbones["rgb"](x)
+    for k in a:
+        assert torch.allclose(a[k], b[k], atol=1e-4)
+
+
+def test_unfrozen_depth_trunk_trains_from_its_stem_and_rgb_keeps_its_frozen_blocks() -> None:
+    config = ModelConfig(trunk="efficientnet_lite0", fpn_norm="none", freeze_depth_trunk=False)
+    model = build_model(config)
+    assert all(p.requires_grad for p in model.backbones["depth"].parameters())
+    assert not any(p.requires_grad for p in model.backbones["rgb"].stem.parameters())
+    assert "depth trunk trained" in config.trunk_label

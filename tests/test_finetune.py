@@ -12,6 +12,7 @@ import pytest
 
 torch = pytest.importorskip("torch")
 
+from model_export.checkpoint.weights import load_init_weights  # noqa: E402
 from model_export.training.loop import replay_mix  # noqa: E402
 from model_export.training.schedule import TrainSettings, train_settings  # noqa: E402
 
@@ -50,10 +51,19 @@ def test_finetune_warm_starts_replays_and_records_its_segment(tmp_path: Path) ->
     mmrnet(
         "train", "--data", str(SAMPLE), "--out", "cell", "--profile", "tiny", "--threads", "1",
         "--init-from", "base/last.pt", "--replay", str(SAMPLE), "--replay-fraction", "0.5",
+        "--freeze", "depth_trunk",
     )  # fmt: skip
+    base, _, _ = load_init_weights(tmp_path / "base" / "last.pt")  # the warm start
     state = torch.load(tmp_path / "cell" / "last.pt", weights_only=False)
+    # The frozen part kept its warm start's weights to the bit; the RGB trunk trained on.
+    tuned = state["model"]
+    depth = [k for k in tuned if k.startswith("backbones.depth.")]
+    rgb = [k for k in tuned if k.startswith("backbones.rgb.") and tuned[k].is_floating_point()]
+    assert depth and all(torch.equal(tuned[k], base[k]) for k in depth)
+    assert any(not torch.equal(tuned[k], base[k]) for k in rgb)
     first, second = state["segments"]
     assert first["replay"] is None and second["replay"] == {"data": str(SAMPLE), "fraction": 0.5}
+    assert first["frozen"] == [] and second["frozen"] == ["depth_trunk"]
     assert second["init_from"] == "base/last.pt" and second["steps"] == 6
     run = json.loads((tmp_path / "cell" / "run.json").read_text())
     assert run["settings"]["replay"] == str(SAMPLE)

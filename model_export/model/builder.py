@@ -62,10 +62,12 @@ def build_trunk(config: ModelConfig, modality: Modality, imagenet: bool = False)
     trunk has them (depth: the same weights adapted to one channel)."""
     if config.trunk == "resnet":
         return ResNetTrunk(IN_CHANNELS[modality], config.backbone_depth)
+    frozen = modality == Modality.RGB or config.freeze_depth_trunk
     trunk = LiteTrunk(
         config.trunk.removeprefix("efficientnet_"),
         IN_CHANNELS[modality],
-        freeze_blocks=config.frozen_trunk_blocks,
+        freeze_blocks=config.frozen_trunk_blocks if frozen else None,
+        train_norm_affine=config.trunk_norm == "affine",
     )
     if imagenet:
         trunk.load_imagenet()

@@ -20,6 +20,11 @@ VARIANTS = ("rgb", "depth", "concat", "gated")
 # starting point).
 TRUNKS = ("resnet", "efficientnet_lite0", "efficientnet_lite1", "efficientnet_lite2")
 FPN_NORMS = ("group", "none")
+# An EfficientNet-Lite trunk's BatchNorm: "frozen" keeps ImageNet's statistics, scale and shift;
+# "affine" trains each channel's scale and shift over ImageNet's statistics. Both fold into the
+# convolutions at export (the trunk's convolutions have no bias of their own, so under "frozen"
+# every channel's offset stays ImageNet's, also for depth, whose statistics are not a photo's).
+TRUNK_NORMS = ("frozen", "affine")
 
 
 @dataclass
@@ -31,6 +36,10 @@ class ModelConfig:
     frozen_trunk_blocks: int = (
         1  # EfficientNet-Lite: the stem and these first blocks stay ImageNet's
     )
+    trunk_norm: str = "frozen"
+    # False: the depth trunk trains from its stem on (its stem is adapted from RGB's weights,
+    # nothing ImageNet taught about depth).
+    freeze_depth_trunk: bool = True
     fpn_channels: int = 64
     fpn_norm: str = "group"
     # True: exported with dynamic height and width, fed uploads at their own aspect ratio with
@@ -57,6 +66,8 @@ class ModelConfig:
             raise ValueError(f"unknown variant {self.variant!r}; choose one of {VARIANTS}")
         if self.trunk not in TRUNKS:
             raise ValueError(f"unknown trunk {self.trunk!r}; choose one of {TRUNKS}")
+        if self.trunk_norm not in TRUNK_NORMS:
+            raise ValueError(f"unknown trunk_norm {self.trunk_norm!r}; choose one of {TRUNK_NORMS}")
         if self.fpn_norm not in FPN_NORMS:
             raise ValueError(f"unknown fpn_norm {self.fpn_norm!r}; choose one of {FPN_NORMS}")
         # A checkpoint's JSON round trip gives a list; the anchor generator wants a tuple.
@@ -84,7 +95,9 @@ class ModelConfig:
         if self.trunk == "resnet":
             return f"ResNet-{self.backbone_depth} to layer3 (GroupNorm, random init)"
         lite = self.trunk.removeprefix("efficientnet_lite")
-        return f"EfficientNet-Lite{lite} to stride 16 (ImageNet init, frozen BatchNorm)"
+        norm = "frozen BatchNorm" if self.trunk_norm == "frozen" else "BatchNorm, affine trained"
+        depth = "" if self.freeze_depth_trunk else "; depth trunk trained from its stem"
+        return f"EfficientNet-Lite{lite} to stride 16 (ImageNet init, {norm}{depth})"
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)

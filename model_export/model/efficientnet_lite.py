@@ -212,10 +212,18 @@ class LiteTrunk(nn.Module):
 
     Returns the features after the last block at strides 4, 8 and 16 (Lite0: 24, 40 and 112
     channels after blocks 2, 4 and 10), keyed by ``FEATURE_NAMES``, as ``ResNetTrunk`` does.
-    ``freeze_blocks``: the stem and this many first blocks keep their ImageNet weights.
+    ``freeze_blocks``: the stem and this many first blocks keep their ImageNet weights (None:
+    nothing is frozen). ``train_norm_affine``: BatchNorm's scale and shift are trained
+    (``train_affine``), its statistics stay ImageNet's.
     """
 
-    def __init__(self, name: str, in_channels: int, freeze_blocks: int = 1) -> None:
+    def __init__(
+        self,
+        name: str,
+        in_channels: int,
+        freeze_blocks: int | None = 1,
+        train_norm_affine: bool = False,
+    ) -> None:
         super().__init__()
         stages = scaled_stages(LITE_VARIANTS[name])
         self.name = name
@@ -226,12 +234,11 @@ class LiteTrunk(nn.Module):
         self.blocks = build_blocks(kept)
         self.taps = _feature_taps(kept)
         self.out_channels = [self.blocks[i].project[1].out_channels for i in self.taps]
-        self.freeze_blocks = freeze_blocks
-        self._freeze()
-
-    def _freeze(self) -> None:
-        for module in (self.stem, *self.blocks[: self.freeze_blocks]):
-            module.requires_grad_(False)
+        if train_norm_affine:
+            train_affine(self)
+        if freeze_blocks is not None:
+            for module in (self.stem, *self.blocks[:freeze_blocks]):
+                module.requires_grad_(False)
 
     def load_imagenet(self) -> None:
         """The ImageNet weights; a one-channel (depth) stem gets them adapted (``depth_stem``)."""
@@ -288,6 +295,18 @@ def _feature_taps(stages: list[Stage]) -> list[int]:
         block += s.repeats
         last_block_at[_stride_after(stages, i)] = block
     return [last_block_at[stride] for stride in (4, 8, 16)]
+
+
+def train_affine(module: nn.Module) -> nn.Module:
+    """``module`` with every frozen BatchNorm's scale and shift made trainable parameters, in
+    place; the statistics stay buffers, and state-dict names do not change (a checkpoint of
+    either kind loads into the other)."""
+    for bn in module.modules():
+        if isinstance(bn, FrozenBatchNorm2d):
+            for name in ("weight", "bias"):
+                value = bn._buffers.pop(name)
+                bn.register_parameter(name, nn.Parameter(value))
+    return module
 
 
 def fold_batchnorm(module: nn.Module) -> nn.Module:

@@ -12,8 +12,10 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from model_export.model.config import TRUNK_NORMS
 from model_export.training.schedule import (
     CONDITION_PROBS,
+    FREEZABLE,
     PROFILES,
     SIZE,
     TRUNK,
@@ -38,6 +40,27 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="a fresh model's trunk: efficientnet_lite0, _lite1 or _lite2 (ImageNet weights), "
         "or resnet (ResNet-18, random init, as models up to 0.4.2); a warm start keeps its own "
         "(default: %(default)s)",
+    )
+    parser.add_argument(
+        "--trunk-norm",
+        choices=TRUNK_NORMS,
+        help="an EfficientNet-Lite trunk's BatchNorm: frozen at ImageNet's, or affine (scale and "
+        "shift trained over ImageNet's statistics); default: the warm start's, else frozen",
+    )
+    parser.add_argument(
+        "--unfreeze-depth-trunk",
+        action="store_true",
+        help="train the depth trunk from its stem on (its stem is adapted from RGB's weights); "
+        "default: the warm start's, else frozen as the RGB trunk's",
+    )
+    parser.add_argument(
+        "--freeze",
+        nargs="+",
+        default=[],
+        choices=sorted(FREEZABLE),
+        metavar="PART",
+        help="model parts kept at their warm start's weights, e.g. depth_trunk when fine-tuning "
+        f"on a cell whose light, not its geometry, is new (choices: {', '.join(FREEZABLE)})",
     )
     parser.add_argument(
         "--profile",
@@ -129,6 +152,9 @@ def settings_from_args(args: argparse.Namespace) -> TrainSettings:
         trunk=args.trunk,
         replay=args.replay,
         replay_fraction=args.replay_fraction,
+        trunk_norm=args.trunk_norm,
+        freeze_depth_trunk=False if args.unfreeze_depth_trunk else None,
+        freeze=tuple(args.freeze),
     )
 
 

@@ -36,7 +36,7 @@ from model_export.evaluation.predict import TorchPredictor
 from model_export.export.card import dataset_info, hardware_description
 from model_export.model import ModelConfig, build_model, model_config
 from model_export.training import distributed
-from model_export.training.schedule import TrainSettings, cosine_lr
+from model_export.training.schedule import FREEZABLE, TrainSettings, cosine_lr
 from service.contract import CONDITIONS, Condition
 
 
@@ -152,7 +152,12 @@ class Trainer:
             state_dict, config, metadata = load_init_weights(settings.init_from)
             # The warm start's architecture, at this run's input size.
             self.config = ModelConfig(
-                **{**config, "input_height": settings.size[0], "input_width": settings.size[1]}
+                **{
+                    **config,
+                    "input_height": settings.size[0],
+                    "input_width": settings.size[1],
+                    **settings.config_overrides(),
+                }
             )
             self.model = build_model(self.config).to(self.device)
             self.model.load_state_dict(state_dict)
@@ -163,7 +168,10 @@ class Trainer:
                 flush=True,
             )
         else:
-            self.config = model_config(settings.variant, settings.trunk, settings.size)
+            self.config = replace(
+                model_config(settings.variant, settings.trunk, settings.size),
+                **settings.config_overrides(),
+            )
             self.model = build_model(self.config, imagenet=True).to(self.device)
         # Weight EMA: what validation reports and export ships (detectors trained from
         # scratch gain from it; the log keeps the raw weights' AP beside it).
@@ -172,6 +180,10 @@ class Trainer:
             multi_avg_fn=torch.optim.swa_utils.get_ema_multi_avg_fn(settings.schedule.ema_decay),
             use_buffers=True,
         )
+        frozen_prefixes = tuple(FREEZABLE[part] + "." for part in settings.freeze)
+        for name, parameter in self.model.named_parameters():
+            if name.startswith(frozen_prefixes):
+                parameter.requires_grad_(False)
         self.optimizer = torch.optim.AdamW(
             [p for p in self.model.parameters() if p.requires_grad],
             lr=settings.schedule.lr,
@@ -406,6 +418,7 @@ class Trainer:
                 if self.s.replay
                 else None
             ),
+            "frozen": list(self.s.freeze),
             "steps": self.step - self.segment_start_step,
             "batch_size": self.s.schedule.batch_size,
             "peak_lr": self.s.schedule.lr,

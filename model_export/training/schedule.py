@@ -45,6 +45,16 @@ PROFILES = {
 CONDITION_PROBS = (1 / 3, 1 / 3, 1 / 3)
 SIZE = (240, 320)
 TRUNK = "efficientnet_lite0"  # a fresh model's trunk (model.config.TRUNKS)
+# The parts of a model that training can keep at their warm start's weights (``--freeze``),
+# each the prefix of its parameters' names.
+FREEZABLE = {
+    "rgb_trunk": "backbones.rgb",
+    "depth_trunk": "backbones.depth",
+    "fusion": "fusion",
+    "fpn": "fpn",
+    "rpn": "rpn",
+    "roi_heads": "roi_heads",
+}
 
 
 @dataclass
@@ -68,6 +78,15 @@ class TrainSettings:
     trunk: str = TRUNK
     replay: Path | None = None  # scenes mixed in (fine-tuning: what the model already knew)
     replay_fraction: float = 0.5
+    # Trunk training choices over the preset's or the warm start's config (None: keep theirs).
+    trunk_norm: str | None = None
+    freeze_depth_trunk: bool | None = None
+    freeze: tuple[str, ...] = ()  # FREEZABLE parts not trained in this segment
+
+    def config_overrides(self) -> dict[str, Any]:
+        """The ``ModelConfig`` fields these settings set, whatever the model starts from."""
+        fields = {"trunk_norm": self.trunk_norm, "freeze_depth_trunk": self.freeze_depth_trunk}
+        return {k: v for k, v in fields.items() if v is not None}
 
     def record(self) -> dict[str, Any]:
         """Flat, JSON-ready settings (schedule fields at top level) for run.json and checkpoints."""
@@ -102,6 +121,9 @@ def train_settings(
     trunk: str = TRUNK,
     replay: Path | None = None,
     replay_fraction: float = 0.5,
+    trunk_norm: str | None = None,
+    freeze_depth_trunk: bool | None = None,
+    freeze: tuple[str, ...] = (),
 ) -> TrainSettings:
     """Settings on ``profile``'s schedule, its steps, batch size, peak rate and EMA decay
     overridden where given (warm-up then at most a tenth of the steps). ``command``: the
@@ -136,6 +158,9 @@ def train_settings(
         trunk=trunk,
         replay=replay,
         replay_fraction=replay_fraction,
+        trunk_norm=trunk_norm,
+        freeze_depth_trunk=freeze_depth_trunk,
+        freeze=tuple(freeze),
     )
 
 
