@@ -17,6 +17,7 @@ from api_helpers import files_of
 
 from model_export.data.dataset import BinPickingDataset
 from model_export.export.card import render_card
+from model_export.model.config import ModelConfig, model_config
 from model_export.quantization.gate import GATE_IMAGE_MC, GATE_MASK_AP, quality_gate
 from service.cli import main
 from service.contract import Condition
@@ -151,3 +152,10 @@ def test_eval_writes_the_gate_into_the_quantized_card(
     client = make_client(model_path=folder / "int8.onnx", safety_policy="mc")  # no risk model
     summary = client.get("/v1/model").json()["card"]
     assert summary["quantization"]["quality_gate_passed"] is gate["passed"]
+
+
+def test_only_a_model_with_group_norm_is_re_exported_before_quantizing() -> None:
+    # EfficientNet-Lite models have no GroupNorm form to re-export: recovering their weights from
+    # the folded graph failed (a convolution's bias paired twice), so quantize uses the file.
+    assert ModelConfig().has_group_norm  # the ResNet-18 models up to 0.4.2
+    assert not model_config("gated", "efficientnet_lite0", (240, 320)).has_group_norm

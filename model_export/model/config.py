@@ -90,6 +90,11 @@ class ModelConfig:
         return self.trunk != "resnet"
 
     @property
+    def has_group_norm(self) -> bool:
+        """Whether the graph holds GroupNorm (the ResNet trunks', or the FPN's)."""
+        return self.trunk == "resnet" or self.fpn_norm == "group"
+
+    @property
     def trunk_label(self) -> str:
         """The trunk as the model card names it."""
         if self.trunk == "resnet":

@@ -60,7 +60,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         choices=["torch", "as-exported"],
         default="torch",
         help="torch: quantize the weights re-exported with torch's GroupNorm form (one consumer "
-        "per activation: faster in INT8); as-exported: quantize the file's own graph",
+        "per activation: faster in INT8); as-exported: quantize the file's own graph, which is "
+        "what a model without GroupNorm always gets",
     )
     parser.add_argument(
         "--float-nodes",
@@ -105,7 +106,8 @@ def run(args: argparse.Namespace) -> int:
     feeds = (feed for sample in samples for feed in sample_feeds(sample))
     with tempfile.TemporaryDirectory() as tmp:
         graph = args.onnx
-        if args.group_norm == "torch":
+        # A model without GroupNorm (EfficientNet-Lite trunks, no FPN norm) has no other form.
+        if args.group_norm == "torch" and ModelConfig(**float_card["model"]).has_group_norm:
             graph = Path(tmp) / "torch_group_norm.onnx"
             export_torch_group_norm(args.onnx, float_card, graph)
         excluded = quantize(
