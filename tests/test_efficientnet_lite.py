@@ -100,6 +100,15 @@ def test_depth_stem_sees_depth_as_the_grey_photograph_it_would_be() -> None:
     assert torch.allclose(a[..., 1:-1, 1:-1], b[..., 1:-1, 1:-1], atol=1e-4)
 
 
+def assert_same_rgb_features(model: torch.nn.Module, folded: torch.nn.Module) -> None:
+    """The RGB trunk of ``folded`` computes what ``model``'s does, at every level."""
+    x = torch.randn(1, 3, 64, 96)
+    with torch.no_grad():
+        a, b = model.backbones["rgb"](x), folded.backbones["rgb"](x)
+    for k in a:
+        assert torch.allclose(a[k], b[k], atol=1e-4)
+
+
 def test_fold_batchnorm_keeps_the_outputs_and_leaves_no_norm() -> None:
     model = build_model(
         ModelConfig(trunk="efficientnet_lite0", fpn_norm="none", dynamic_input=True), imagenet=True
@@ -109,11 +118,7 @@ def test_fold_batchnorm_keeps_the_outputs_and_leaves_no_norm() -> None:
         isinstance(m, torch.nn.modules.batchnorm._NormBase | type(model.backbones["rgb"].stem[2]))
         for m in folded.modules()
     )
-    x = torch.randn(1, 3, 64, 96)
-    with torch.no_grad():
-        a, b = model.backbones["rgb"](x), folded.backbones["rgb"](x)
-    for k in a:
-        assert torch.allclose(a[k], b[k], atol=1e-4)
+    assert_same_rgb_features(model, folded)
 
 
 def test_affine_trunk_norm_trains_scale_and_shift_and_still_folds() -> None:
@@ -136,12 +141,7 @@ def test_affine_trunk_norm_trains_scale_and_shift_and_still_folds() -> None:
     with torch.no_grad():
         bn.bias.add_(0.5)  # a trained shift, which folding must carry
     model.eval()
-    folded = fold_batchnorm(copy.deepcopy(model))
-    x = torch.randn(1, 3, 64, 96)
-    with torch.no_grad():
-        a, b = model.backbones["rgb"](x), folded.backbones["rgb"](x)
-    for k in a:
-        assert torch.allclose(a[k], b[k], atol=1e-4)
+    assert_same_rgb_features(model, fold_batchnorm(copy.deepcopy(model)))
 
 
 def test_unfrozen_depth_trunk_trains_from_its_stem_and_rgb_keeps_its_frozen_blocks() -> None:

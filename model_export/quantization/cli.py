@@ -90,10 +90,10 @@ def run(args: argparse.Namespace) -> int:
 
     start = time.perf_counter()
     size = input_size(float_card)
+    config = ModelConfig(**float_card["model"])
     # A dynamic-input model is calibrated on scenes at their own shape, as it is served.
-    short_side = ModelConfig(**float_card["model"]).short_side
     splits = [
-        BinPickingDataset(d, size, limit=args.calibration_scenes, short_side=short_side)
+        BinPickingDataset(d, size, limit=args.calibration_scenes, short_side=config.short_side)
         for d in args.calibration
     ]
     # Counted in scenes: a scene whose depth the service would refuse gives fewer feeds.
@@ -107,7 +107,7 @@ def run(args: argparse.Namespace) -> int:
     with tempfile.TemporaryDirectory() as tmp:
         graph = args.onnx
         # A model without GroupNorm (EfficientNet-Lite trunks, no FPN norm) has no other form.
-        if args.group_norm == "torch" and ModelConfig(**float_card["model"]).has_group_norm:
+        if args.group_norm == "torch" and config.has_group_norm:
             graph = Path(tmp) / "torch_group_norm.onnx"
             export_torch_group_norm(args.onnx, float_card, graph)
         excluded = quantize(

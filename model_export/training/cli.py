@@ -154,7 +154,7 @@ def settings_from_args(args: argparse.Namespace) -> TrainSettings:
         replay_fraction=args.replay_fraction,
         trunk_norm=args.trunk_norm,
         freeze_depth_trunk=False if args.unfreeze_depth_trunk else None,
-        freeze=tuple(args.freeze),
+        freeze=args.freeze,
     )
 
 
