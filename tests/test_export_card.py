@@ -84,3 +84,14 @@ def test_the_bundled_card_from_before_still_renders() -> None:
     rgb_off = ap["rgb_off"]  # the depth-only condition
     assert f"| depth only (RGB off) | {rgb_off['box_ap']:.1f} | {rgb_off['mask_ap']:.1f} |" in test
     assert "| rgb_off |" not in md and "Image MC score: box 0.775, mask 0.747" in md
+
+
+def test_the_card_names_each_split_in_one_line_not_a_json_dump() -> None:
+    card = json.loads((REPO / "models" / "mmrnet_default.json").read_text())
+    cell = {"id": 1, "catalogue": [{"item": 0, "object_id": 929}], "light": {"ambient": 0.25}}
+    card["training"]["data"]["train"] |= {"cell": cell, "subset_of": "data/cell-1"}
+    data = next(line for line in render_card(card).splitlines() if line.startswith("- Data:"))
+    train = "train `data/train` (3000 scenes, split train, seed 2, 240x320, cell 1, subset of"
+    assert train in data
+    assert "val `data/val` (100 scenes, split val, seed 1" in data
+    assert "catalogue" not in data and "{" not in data  # the cell's definition stays in the JSON

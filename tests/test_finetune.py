@@ -40,6 +40,10 @@ def test_finetune_profile_ema_forgets_the_warm_start() -> None:
     assert settings(profile="cpu").schedule.ema_decay == 0.999
     assert settings(profile="finetune", ema_decay=0.9).schedule.ema_decay == 0.9
     assert settings(profile="finetune").record()["ema_decay"] == finetune.ema_decay
+    # The cell recipe's input is the profile's; a given one wins.
+    assert settings(profile="finetune").size == (360, 480)
+    assert settings(profile="cpu").size == (240, 320)
+    assert settings(profile="finetune", size=(240, 320)).size == (240, 320)
 
 
 @pytest.mark.slow
@@ -67,3 +71,25 @@ def test_finetune_warm_starts_replays_and_records_its_segment(tmp_path: Path) ->
     assert second["init_from"] == "base/last.pt" and second["steps"] == 6
     run = json.loads((tmp_path / "cell" / "run.json").read_text())
     assert run["settings"]["replay"] == str(SAMPLE)
+
+
+def test_a_warm_start_trains_at_its_trunks_input_whatever_its_export(tmp_path: Path) -> None:
+    """A dynamic input is an export's choice (0.4.3 is 0.4.2's weights exported with one): the
+    ResNet weights fine-tune at a fixed input as they were trained, a pretrained trunk's at a
+    dynamic one."""
+    from model_export.checkpoint.weights import save_weights
+    from model_export.model import build_model, model_config
+    from model_export.training.loop import Trainer
+
+    for trunk, dynamic in (("resnet", False), ("efficientnet_lite0", True)):
+        config = model_config("gated", trunk, (240, 320))
+        config.dynamic_input = True  # as exported
+        path = tmp_path / f"{trunk}.weights.pt"
+        save_weights(build_model(config).state_dict(), path, {}, config.to_dict())
+        settings = train_settings(
+            data=SAMPLE, out=tmp_path / trunk, command="test", profile="tiny", init_from=path,
+            size=(360, 480), threads=1,
+        )  # fmt: skip
+        trainer = Trainer(settings)
+        assert trainer.config.dynamic_input is dynamic
+        assert (trainer.config.input_height, trainer.config.input_width) == (360, 480)

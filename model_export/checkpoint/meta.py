@@ -22,6 +22,9 @@ TEST_TIME_FIELDS = (
     "rpn_post_nms_test",
     "score_threshold",
     "detections_per_image",
+    # Every trunk is fully convolutional: a model trained at one fixed shape can still be
+    # exported with a dynamic input and fed each camera at its own aspect ratio.
+    "dynamic_input",
 )
 
 
@@ -146,8 +149,19 @@ def add_test_time_arguments(parser: argparse.ArgumentParser) -> None:
         type=int,
         help="RPN proposals per level before NMS (default: the checkpoint's)",
     )
+    parser.add_argument(
+        "--dynamic-input",
+        action="store_const",
+        const=True,
+        help="dynamic height and width: fed at the upload's aspect ratio, short side the "
+        "trained input's (default: the checkpoint's; pretrained-trunk models always are)",
+    )
 
 
-def test_time_overrides(args: argparse.Namespace) -> dict[str, int | None]:
+def test_time_overrides(args: argparse.Namespace) -> dict[str, int | bool | None]:
     """The ``load_checkpoint`` overrides ``add_test_time_arguments``' options ask for."""
-    return {"rpn_post_nms_test": args.test_proposals, "rpn_pre_nms_test": args.test_pre_nms}
+    return {
+        "rpn_post_nms_test": args.test_proposals,
+        "rpn_pre_nms_test": args.test_pre_nms,
+        "dynamic_input": args.dynamic_input,
+    }

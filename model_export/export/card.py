@@ -239,7 +239,7 @@ def render_card(card: dict[str, Any]) -> str:
         trunk=ModelConfig(**m).trunk_label,
         passes=", ".join(card["passes"]),
         command=t["command"],
-        data=json.dumps(t["data"]),
+        data=_data_md(t["data"]),
         train_scenes=t["train_scenes"],
         steps=t["steps"],
         batch_size=t["batch_size"],
@@ -255,6 +255,25 @@ def render_card(card: dict[str, Any]) -> str:
         input_shapes=_input_shapes_md(card.get("input_shapes")),
         quantization=_quantization_md(card),
     )
+
+
+def _data_md(data: dict[str, Any]) -> str:
+    """Each split the run read, in one line: its path and the generator's record (a cell's full
+    definition stays in the JSON card)."""
+
+    def split_md(role: str, info: dict[str, Any]) -> str:
+        facts = [
+            f"{info['num_scenes']} scenes" if "num_scenes" in info else None,
+            f"split {info['split']}" if "split" in info else None,
+            f"seed {info['seed']}" if "seed" in info else None,
+            f"{info['height']}x{info['width']}" if "height" in info else None,
+            f"cell {info['cell']['id']}" if isinstance(info.get("cell"), dict) else None,
+            f"subset of `{info['subset_of']}`" if "subset_of" in info else None,
+            info.get("generator"),
+        ]
+        return f"{role} `{info.get('path')}` ({', '.join(f for f in facts if f)})"
+
+    return "; ".join(split_md(role, info) for role, info in data.items() if isinstance(info, dict))
 
 
 def _input_md(m: dict[str, Any]) -> str:

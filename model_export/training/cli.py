@@ -89,7 +89,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         metavar=("BOTH", "RGB", "DEPTH"),
         help="probabilities of the dynamic-ensemble conditions",
     )
-    parser.add_argument("--size", default=f"{SIZE[0]}x{SIZE[1]}", help="model input HxW")
+    parser.add_argument(
+        "--size",
+        help=f"model input HxW (default: the profile's: {SIZE[0]}x{SIZE[1]}, finetune "
+        f"{'x'.join(map(str, PROFILES['finetune'].size))})",
+    )
     parser.add_argument(
         "--seed", type=int, default=0, help="seed of the weights, data order and conditions"
     )
@@ -114,7 +118,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--replay-fraction",
         type=float,
         default=0.5,
-        help="share of scenes drawn from --replay",
+        help="share of scenes drawn from --replay (default: %(default)s)",
     )
     parser.add_argument(
         "--ema-decay",
@@ -128,7 +132,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def settings_from_args(args: argparse.Namespace) -> TrainSettings:
-    height, width = (int(v) for v in args.size.lower().split("x"))
+    size = tuple(int(v) for v in args.size.lower().split("x")) if args.size else None
     return train_settings(
         data=args.data,
         val=args.val,
@@ -140,7 +144,7 @@ def settings_from_args(args: argparse.Namespace) -> TrainSettings:
         lr=args.lr,
         dynamic_ensemble=not args.no_dynamic_ensemble,
         condition_probs=tuple(args.condition_probs),
-        size=(height, width),
+        size=size,
         seed=args.seed,
         threads=args.threads,
         resume=args.resume,

@@ -150,12 +150,15 @@ class Trainer:
         self.resumes: list[dict[str, Any]] = []
         if settings.init_from is not None:
             state_dict, config, metadata = load_init_weights(settings.init_from)
-            # The warm start's architecture, at this run's input size.
+            # The warm start's architecture, at this run's input size. A dynamic input is an
+            # export's choice (0.4.3 is 0.4.2's weights so exported): training feeds the input
+            # its trunk's preset has, as the warm start was trained.
             self.config = ModelConfig(
                 **{
                     **config,
                     "input_height": settings.size[0],
                     "input_width": settings.size[1],
+                    "dynamic_input": ModelConfig(**config).pretrained,
                     **settings.config_overrides(),
                 }
             )

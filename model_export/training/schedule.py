@@ -11,6 +11,8 @@ from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 from typing import Any
 
+SIZE = (240, 320)  # a model's input HxW unless a profile or --size says otherwise
+
 
 @dataclass(frozen=True)
 class Profile:
@@ -25,6 +27,7 @@ class Profile:
     checkpoint_every: int
     loader_workers: int
     ema_decay: float = 0.999  # of the weight EMA that validation reports and export ships
+    size: tuple[int, int] = SIZE
 
 
 PROFILES = {
@@ -32,18 +35,19 @@ PROFILES = {
     # model's segments; the CPU model decides, see model_export/common/machine.py).
     "cpu": Profile(8000, 2, 3e-4, 300, 1000, 40, 100, 1),
     "gpu": Profile(30000, 8, 6e-4, 1000, 2000, 100, 500, 6),
-    # A warm-started model on a cell's few hundred labelled frames (docs/cell.md): short, at a
-    # tenth of the cpu profile's rate, validated often on the cell's held-out frames.
-    # Its EMA forgets faster: at 0.999, 45% of the EMA after 800 steps is still the warm start
-    # (0.999^800), which held a cell's held-out fused mask AP 1-2.5 points under the raw
-    # weights' until the rate had decayed (0.4.2 on simulated cell 1, docs/cell.md).
-    "finetune": Profile(800, 2, 1e-4, 50, 100, 50, 100, 1, ema_decay=0.995),
+    # A warm-started model on a cell's few hundred labelled frames (docs/cell.md), validated
+    # often on the cell's held-out frames: recipe E, whose input (1.5x the bundled model's side)
+    # is what the cell's thin objects lacked: +7.5 and +8.0 fused mask AP in two runs on
+    # simulated cell 1's held-out frames, nothing of `test` forgotten, 29 minutes on 2 cores.
+    # Its EMA forgets faster: at 0.999, 30% of the EMA after 1,200 steps would still be the
+    # warm start, which held a cell's held-out fused mask AP 1-2.5 points under the raw weights'
+    # until the rate had decayed (run A, docs/cell.md).
+    "finetune": Profile(1200, 2, 4e-4, 50, 100, 50, 100, 1, ema_decay=0.995, size=(360, 480)),
     # A few iterations on tiny scenes: what CI runs.
     "tiny": Profile(6, 2, 3e-4, 2, 3, 2, 3, 0),
 }
 # Dynamic-ensemble draw probabilities, in the order of service.contract.CONDITIONS.
 CONDITION_PROBS = (1 / 3, 1 / 3, 1 / 3)
-SIZE = (240, 320)
 TRUNK = "efficientnet_lite0"  # a fresh model's trunk (model.config.TRUNKS)
 # The parts of a model that training can keep at their warm start's weights (``--freeze``),
 # each the prefix of its parameters' names.
@@ -110,7 +114,7 @@ def train_settings(
     lr: float | None = None,
     dynamic_ensemble: bool = True,
     condition_probs: tuple[float, float, float] = CONDITION_PROBS,
-    size: tuple[int, int] = SIZE,
+    size: tuple[int, int] | None = None,
     seed: int = 0,
     threads: int = 2,
     resume: bool = False,
@@ -125,9 +129,10 @@ def train_settings(
     freeze_depth_trunk: bool | None = None,
     freeze: tuple[str, ...] = (),
 ) -> TrainSettings:
-    """Settings on ``profile``'s schedule, its steps, batch size, peak rate and EMA decay
-    overridden where given (warm-up then at most a tenth of the steps). ``command``: the
-    ``mmrnet train`` command line that asks for them, recorded in the run and the model card."""
+    """Settings on ``profile``'s schedule, its steps, batch size, peak rate, EMA decay and
+    input size overridden where given (warm-up then at most a tenth of the steps).
+    ``command``: the ``mmrnet train`` command line that asks for them, recorded in the run and
+    the model card."""
     base = PROFILES[profile]
     steps = steps or base.steps
     schedule = replace(
@@ -147,7 +152,7 @@ def train_settings(
         schedule=schedule,
         dynamic_ensemble=dynamic_ensemble,
         condition_probs=condition_probs,
-        size=size,
+        size=size or base.size,
         seed=seed,
         threads=threads,
         resume=resume,
