@@ -87,7 +87,7 @@ def test_the_bundled_card_from_before_still_renders() -> None:
 
 
 def test_the_card_names_each_split_in_one_line_not_a_json_dump() -> None:
-    card = json.loads((REPO / "models" / "mmrnet_default.json").read_text())
+    card = json.loads((REPO / "models" / "mmrnet_lite0.json").read_text())
     cell = {"id": 1, "catalogue": [{"item": 0, "object_id": 929}], "light": {"ambient": 0.25}}
     card["training"]["data"]["train"] |= {"cell": cell, "subset_of": "data/cell-1"}
     data = next(line for line in render_card(card).splitlines() if line.startswith("- Data:"))
@@ -95,3 +95,31 @@ def test_the_card_names_each_split_in_one_line_not_a_json_dump() -> None:
     assert train in data
     assert "val `data/val` (100 scenes, split val, seed 1" in data
     assert "catalogue" not in data and "{" not in data  # the cell's definition stays in the JSON
+
+
+def test_a_re_export_of_the_same_file_keeps_its_measurements() -> None:
+    from model_export.export.cli import MEASUREMENTS, with_earlier_measurements
+
+    earlier = {"sha256": "a", "version": "1", **{k: {"measured": k} for k in MEASUREMENTS}}
+    fresh = {"sha256": "a", "version": "2"}
+    kept = with_earlier_measurements(fresh, earlier)
+    assert kept["version"] == "2" and all(kept[k] == {"measured": k} for k in MEASUREMENTS)
+    assert with_earlier_measurements({"sha256": "b"}, earlier) == {"sha256": "b"}  # another file
+
+
+def test_a_card_exported_from_committed_weights_describes_their_last_segment(
+    tmp_path: Path,
+) -> None:
+    # A weights file's metadata: its segments, no run of its own (0.4.3 is 0.4.2's re-exported).
+    command = "mmrnet train --data data/train --out runs/seg6 --steps 3400 --seed 4 --threads 2"
+    last = {**SEGMENTS[0], "command": command, "data_seed": 2, "train_scenes": 3000}
+    onnx = tmp_path / "m.onnx"
+    onnx.write_bytes(b"not a real graph")
+    meta = {"segments": [SEGMENTS[1], last]}
+    card = model_card(_model(), meta, tmp_path / "w.pt", onnx, "m", "1.0", CONDITIONS, 17)
+    t = card["training"]
+    assert t["command"] == command and t["complete"] and t["hardware"] == "CPU, 2 threads"
+    assert (t["batch_size"], t["seed"], t["train_scenes"]) == (2, 4, 3000)
+    assert card["dynamic_ensemble"] is True  # train's default: the command does not opt out
+    assert t["data"]["train"] == {"path": "data/train", "seed": 2, "generator": None}
+    assert "a snapshot" not in render_card(card)

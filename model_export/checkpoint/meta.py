@@ -48,8 +48,11 @@ def read_meta(path: str | Path) -> dict[str, Any]:
 def is_complete(meta: dict[str, Any]) -> bool:
     """Whether the run finished its schedule: all its steps, or its whole time budget.
 
-    False for a snapshot of a run still in progress.
+    False for a snapshot of a run still in progress; True for a committed weights file (its
+    segments, no run of its own: the schedule behind it is finished).
     """
+    if "settings" not in meta and meta.get("segments"):
+        return True
     settings = meta.get("settings", {})
     steps, budget = settings.get("steps"), settings.get("time_budget_s")
     step, elapsed = meta.get("step", 0), meta.get("elapsed_s", 0.0)

@@ -22,6 +22,7 @@ from model_export.evaluation.metrics import EvalReport
 from model_export.evaluation.shapes import ShapeRow, render
 from model_export.model.config import ModelConfig
 from model_export.quantization.gate import GATE_SPLIT, quality_gate
+from model_export.training.cli import settings_of_command
 from service.contract import CONDITIONS, Condition
 from service.inference.provenance import file_sha256
 
@@ -172,6 +173,21 @@ def model_card(
     run_info = json.loads(run_file.read_text()) if run_file.exists() else {}
     settings = meta.get("settings", {})
     segments = segments_of(meta, run_info)
+    if "settings" not in meta and segments:  # a committed weights file: its last segment's run
+        last = segments[-1]
+        train = {"path": last.get("data"), "seed": last.get("data_seed")}
+        run_info = {
+            "command": last.get("command"),
+            "data": {"train": train | {"generator": last.get("data_generator")}},
+            "train_scenes": last.get("train_scenes"),
+        }
+        ran = settings_of_command(last.get("command") or "")
+        settings = {
+            "batch_size": last.get("batch_size"),
+            "seed": ran.seed if ran else None,
+            "dynamic_ensemble": not ran.no_dynamic_ensemble if ran else None,
+        }
+        meta = {**meta, "hardware": last.get("hardware")}
     return {
         "name": name,
         "version": version,

@@ -10,11 +10,16 @@ from __future__ import annotations
 import argparse
 import json
 from pathlib import Path
+from typing import Any
 
 from model_export.checkpoint.meta import add_test_time_arguments, test_time_overrides
 from model_export.export.card import model_card, write_card
 from model_export.export.graph import OPSET, export_onnx, verify_parity
 from service.contract import CONDITIONS, Condition
+
+# What the commands after export record in the card (eval, fit-risk, geometry-eval,
+# eval-shapes, release-cell): a re-export of the very same file keeps them.
+MEASUREMENTS = ("evaluation", "pick_risk", "geometry_3d", "input_shapes", "cell_release")
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -60,10 +65,8 @@ def run(args: argparse.Namespace) -> int:
     export_onnx(model, args.out, conditions, name, args.version)
     card = model_card(model, meta, args.checkpoint, args.out, name, args.version, conditions, OPSET)
     card_path = args.out.with_suffix(".json")
-    if card_path.exists():  # keep an earlier evaluation only if it measured this very file
-        earlier = json.loads(card_path.read_text()).get("evaluation", {})
-        if earlier.get("model_sha256") == card["sha256"]:
-            card["evaluation"] = earlier
+    if card_path.exists():
+        card = with_earlier_measurements(card, json.loads(card_path.read_text()))
     if args.verify:
         card["onnx_parity"] = verify_parity(model, args.out, args.verify, args.verify_scenes)
         print(f"onnxruntime vs eager torch: {card['onnx_parity']}")
@@ -81,3 +84,10 @@ def run(args: argparse.Namespace) -> int:
     write_card(card, card_path)
     print(f"wrote {args.out} ({args.out.stat().st_size / 2**20:.1f} MiB) and {card_path}")
     return 0
+
+
+def with_earlier_measurements(card: dict[str, Any], earlier: dict[str, Any]) -> dict[str, Any]:
+    """``card`` with ``earlier``'s measurements where those measured this very file."""
+    if earlier.get("sha256") != card["sha256"]:
+        return card
+    return card | {k: earlier[k] for k in MEASUREMENTS if k in earlier}

@@ -10,6 +10,7 @@ process trains on its shard through PyTorch DDP.
 from __future__ import annotations
 
 import argparse
+import shlex
 from pathlib import Path
 
 from model_export.model.config import TRUNK_NORMS
@@ -168,3 +169,15 @@ def run(args: argparse.Namespace) -> int:
 
     Trainer(settings_from_args(args)).fit()
     return 0
+
+
+def settings_of_command(command: str) -> argparse.Namespace | None:
+    """The options a recorded ``mmrnet train ...`` command line ran with (a segment's command
+    is its settings); None if it does not parse as one."""
+    parser = argparse.ArgumentParser(exit_on_error=False, add_help=False)
+    add_arguments(parser)
+    words = shlex.split(command)
+    try:
+        return parser.parse_args(words[2:]) if words[:2] == ["mmrnet", "train"] else None
+    except (argparse.ArgumentError, SystemExit):
+        return None
