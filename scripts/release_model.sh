@@ -12,7 +12,8 @@ MMRNET=${MMRNET:-.venv/bin/mmrnet}
 MODEL=models/mmrnet_default.onnx
 
 # The weights are rounded to float16 before export, so the committed weights reproduce the ONNX.
-"$MMRNET" export --checkpoint "$RUN/last.pt" --out "$MODEL" --version "$VERSION" \
+# Served at any camera shape (since 0.4.3): the graph gets a dynamic input whatever the trunk.
+"$MMRNET" export --checkpoint "$RUN/last.pt" --dynamic-input --out "$MODEL" --version "$VERSION" \
   --verify data/val --weights models/mmrnet_default.weights.pt
 # The study of the paper's claims on the new weights (comparison variants from runs/study where
 # trained). It chooses the MC policy's threshold on val-novel by the rule the pick risk's

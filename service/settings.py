@@ -153,7 +153,7 @@ class Settings(BaseSettings):
     capture_dir: Path | None = None
     # 0.5: the MMRNetImageMCLow threshold; clean frames of the bundled model sit near 0.75.
     capture_mc_threshold: float = Field(0.5, ge=0, le=1)
-    # 0.5: more likely bad than good. The operating point (0.126) would keep most frames.
+    # 0.5: more likely bad than good. The operating point (0.083) would keep most frames.
     capture_risk_threshold: float = Field(0.5, ge=0, le=1)
     capture_sample_fraction: float = Field(0.01, ge=0, le=1)
     capture_max_count: int = Field(1000, ge=1)  # scenes kept; the oldest go first

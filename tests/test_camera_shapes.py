@@ -12,7 +12,7 @@ import pytest
 from api_helpers import files_of, png_bytes
 
 from model_export.data.augment import Augmenter, SceneArrays
-from service.inference.session import ModelInfo
+from service.inference.session import ModelInfo, OnnxModel
 from service.perception.letterbox import INPUT_STRIDE, Letterbox
 from service.perception.masks import decode_rle
 
@@ -138,6 +138,40 @@ def test_a_dynamic_export_runs_any_shape_as_eager_torch_does(tmp_path: Path) -> 
     assert compared > 0
 
 
+@pytest.mark.slow
+def test_a_fixed_input_checkpoint_exports_with_a_dynamic_input(tmp_path: Path) -> None:
+    """``--dynamic-input`` is an inference-only setting: 0.4.2's weights (trained at a fixed
+    240x320) load with or without one, its short side the trained input's, and export to a
+    graph of any height and width that onnxruntime runs as eager torch does."""
+    pytest.importorskip("torch")
+    import onnx
+
+    from model_export.checkpoint.load import load_checkpoint
+    from model_export.evaluation.predict import OnnxPredictor, TorchPredictor
+    from model_export.export.graph import export_onnx
+
+    weights = Path(__file__).resolve().parent.parent / "models" / "mmrnet_default.weights.pt"
+    fixed, _ = load_checkpoint(weights, {"dynamic_input": False})
+    model, _ = load_checkpoint(weights, {"dynamic_input": True})
+    assert fixed.config.short_side is None and model.config.short_side == 240
+    with pytest.raises(ValueError, match="not inference-only"):
+        load_checkpoint(weights, {"fpn_channels": 32})
+    model.roi_heads.score_thresh = 0.05  # random pixels score low: keep some detections
+    path = tmp_path / "dynamic.onnx"
+    export_onnx(model, path, ("fused", "rgb", "depth"), "dynamic", "0")
+    dims = onnx.load(str(path)).graph.input[0].type.tensor_type.shape.dim[2:]
+    assert [d.dim_param for d in dims] == ["height", "width"]
+    rng = np.random.default_rng(0)
+    rgb = rng.standard_normal((3, 240, 432), dtype=np.float32)
+    depth = rng.random((1, 240, 432), dtype=np.float32)
+    presence = np.ones(2, np.float32)
+    a, b = TorchPredictor(model)(rgb, depth, presence), OnnxPredictor(path)(rgb, depth, presence)
+    assert sum(len(d.scores) for d in a.passes.values()) > 0
+    for condition, det in a.passes.items():
+        np.testing.assert_allclose(det.scores, b.passes[condition].scores, atol=1e-3)
+        np.testing.assert_allclose(det.boxes, b.passes[condition].boxes, atol=0.05)
+
+
 @pytest.mark.parametrize(("width", "height"), CAMERAS[:4])
 def test_uploads_of_every_camera_answer_masks_at_their_own_size(
     client, scene: tuple[np.ndarray, np.ndarray], width: int, height: int
@@ -161,7 +195,10 @@ def test_uploads_of_every_camera_answer_masks_at_their_own_size(
         assert ys.min() >= y0 - 1 and ys.max() <= y1 + 1
 
 
-DYNAMIC_MODEL = Path(__file__).resolve().parent.parent / "models" / "mmrnet_lite0.onnx"
+MODELS = Path(__file__).resolve().parent.parent / "models"
+# Both bundled models have a dynamic input: the served default (0.4.3: 0.4.2's weights) and its
+# pretrained-trunk successor.
+DYNAMIC_MODELS = [MODELS / "mmrnet_default.onnx", MODELS / "mmrnet_lite0.onnx"]
 
 
 def mask_iou_matrix(a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -170,16 +207,15 @@ def mask_iou_matrix(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return inter / np.maximum(union, 1)
 
 
+@pytest.mark.parametrize("model", DYNAMIC_MODELS, ids=lambda p: p.stem)
 def test_a_wider_frame_of_the_same_scene_gets_the_same_masks(
-    make_client, scene: tuple[np.ndarray, np.ndarray]
+    make_client, scene: tuple[np.ndarray, np.ndarray], model: Path
 ) -> None:
     """The sample scene padded to 16:9 (black bars on the right; depth there at the floor's
-    distance) and as it is, through the HTTP API of the dynamic-input model: the masks of the
-    4:3 answer are found again (mean best-match mask IoU >= 0.85; the letterboxing 0.4.2 gave
-    0.74)."""
-    if not DYNAMIC_MODEL.is_file():
-        pytest.fail(f"{DYNAMIC_MODEL} is missing: the dynamic-input model ships with the repo")
-    client = make_client(model_path=DYNAMIC_MODEL, safety_policy="mc")
+    distance) and as it is, through the HTTP API of each bundled model: the masks of the 4:3
+    answer are found again (mean best-match mask IoU >= 0.85; 0.4.2's letterboxing gave 0.74)."""
+    assert OnnxModel(model, 1).info.dynamic_short_side == 240, f"{model}: not a dynamic input"
+    client = make_client(model_path=model, safety_policy="mc")
     rgb, depth = scene
     h, w = rgb.shape[:2]
     wide = round(h * 16 / 9)

@@ -6,8 +6,8 @@ import json
 from pathlib import Path
 from types import SimpleNamespace
 
-from model_export.checkpoint.meta import RunInfo, is_complete, segments_of
-from model_export.export.card import card_segments, model_card, render_card
+from model_export.checkpoint.meta import RunInfo, card_segments, is_complete, segments_of
+from model_export.export.card import model_card, render_card
 from service.contract import CONDITIONS
 
 REPO = Path(__file__).resolve().parent.parent

@@ -87,6 +87,29 @@ def segments_of(meta: dict[str, Any], run_info: dict[str, Any] | None = None) ->
     ]
 
 
+def card_segments(card: dict[str, Any]) -> list[dict[str, Any]]:
+    """A card's training segments; a card from before segments were recorded describes one."""
+    t = card.get("training")
+    if not t:
+        return []
+    if t.get("segments"):
+        return list(t["segments"])
+    train = t.get("data", {}).get("train", {})
+    return [
+        {
+            "command": t.get("command"),
+            "data": train.get("path"),
+            "data_seed": train.get("seed"),
+            "data_generator": train.get("generator"),
+            "train_scenes": t.get("train_scenes"),
+            "steps": t.get("steps"),
+            "batch_size": t.get("batch_size"),
+            "wall_time_s": t.get("wall_time_s"),
+            "hardware": t.get("hardware"),
+        }
+    ]
+
+
 @dataclass
 class RunInfo:
     """What reports say about one training run (its checkpoint's metadata)."""

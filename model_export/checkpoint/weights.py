@@ -18,7 +18,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from model_export.export.card import card_segments
+from model_export.checkpoint.meta import card_segments
 from model_export.export.graph import export_onnx
 from model_export.model import ModelConfig, build_model
 from model_export.model.fusion import SoftGateFusion

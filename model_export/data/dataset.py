@@ -198,3 +198,9 @@ def masks_to_boxes(masks: np.ndarray) -> np.ndarray:
         ys, xs = np.nonzero(m)
         boxes[i] = (xs.min(), ys.min(), xs.max() + 1, ys.max() + 1)
     return boxes
+
+
+def dataset_info(root: Path) -> dict[str, Any]:
+    """The generator's record of a split (seed, size, pool), from its annotations.json."""
+    info = json.loads((root / "annotations.json").read_text()).get("info", {})
+    return {"path": str(root), **info}

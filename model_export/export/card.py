@@ -11,12 +11,10 @@ old condition keys (``model_export.common.conditions``): both still render.
 from __future__ import annotations
 
 import json
-import os
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-from model_export.checkpoint.meta import is_complete, segments_of
-from model_export.common.machine import cpu_model
+from model_export.checkpoint.meta import card_segments, is_complete, segments_of
 from model_export.common.plain import from_plain
 from model_export.evaluation.metrics import EvalReport
 from model_export.evaluation.shapes import ShapeRow, render
@@ -27,8 +25,6 @@ from service.contract import CONDITIONS, Condition
 from service.inference.provenance import file_sha256
 
 if TYPE_CHECKING:  # torch: the card is read and rendered without it
-    import torch
-
     from model_export.model import MMRNet
 
 CARD = """\
@@ -137,26 +133,6 @@ PICK_RISK_ROW = (
 )
 
 
-def dataset_info(root: Path) -> dict[str, Any]:
-    """The generator's record of a split (seed, size, pool), from its annotations.json."""
-    info = json.loads((root / "annotations.json").read_text()).get("info", {})
-    return {"path": str(root), **info}
-
-
-def hardware_description(device: torch.device | None = None) -> str:
-    """What a job runs on: the CUDA device's name, else the CPU model with torch's thread count.
-
-    ``device``: a ``torch.device`` (default: the first GPU if there is one, else the CPU).
-    """
-    import torch
-
-    if device is None:
-        device = torch.device("cuda", 0) if torch.cuda.is_available() else torch.device("cpu")
-    if device.type == "cuda":
-        return torch.cuda.get_device_name(device)
-    return f"CPU {cpu_model()}, {torch.get_num_threads()} threads ({os.cpu_count()} cores)"
-
-
 def model_card(
     model: MMRNet,
     meta: dict[str, Any],
@@ -215,29 +191,6 @@ def model_card(
         },
         "evaluation": {},
     }
-
-
-def card_segments(card: dict[str, Any]) -> list[dict[str, Any]]:
-    """A card's training segments; a card from before segments were recorded describes one."""
-    t = card.get("training")
-    if not t:
-        return []
-    if t.get("segments"):
-        return list(t["segments"])
-    train = t.get("data", {}).get("train", {})
-    return [
-        {
-            "command": t.get("command"),
-            "data": train.get("path"),
-            "data_seed": train.get("seed"),
-            "data_generator": train.get("generator"),
-            "train_scenes": t.get("train_scenes"),
-            "steps": t.get("steps"),
-            "batch_size": t.get("batch_size"),
-            "wall_time_s": t.get("wall_time_s"),
-            "hardware": t.get("hardware"),
-        }
-    ]
 
 
 def write_card(card: dict[str, Any], path: Path) -> None:

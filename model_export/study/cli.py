@@ -14,7 +14,7 @@ from pathlib import Path
 
 import cv2
 
-from model_export.export.card import hardware_description
+from model_export.common.machine import hardware_description
 from model_export.study.claims import claims
 from model_export.study.figures import plot_figures
 from model_export.study.options import StudyOptions

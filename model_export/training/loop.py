@@ -29,11 +29,11 @@ from torch.utils.data import (
 
 from model_export.checkpoint.weights import load_init_weights
 from model_export.common.conditions import by_condition
+from model_export.common.machine import hardware_description
 from model_export.data.augment import Augmenter
-from model_export.data.dataset import BinPickingDataset, Sample, training_presence
+from model_export.data.dataset import BinPickingDataset, Sample, dataset_info, training_presence
 from model_export.evaluation.metrics import evaluate_ap
 from model_export.evaluation.predict import TorchPredictor
-from model_export.export.card import dataset_info, hardware_description
 from model_export.model import ModelConfig, build_model, model_config
 from model_export.training import distributed
 from model_export.training.schedule import FREEZABLE, TrainSettings, cosine_lr
