@@ -272,10 +272,12 @@ def test_the_padding_does_not_count_against_the_depth_invalid_limit() -> None:
 
 @pytest.mark.parametrize(
     ("rows", "cols", "gate_shape"),
-    [(slice(30, 210), slice(None), (2, 24, 40)), (slice(None), slice(70, 250), (2, 30, 24))],
+    # The gate map (stride 8) over the upload at its own aspect ratio, short side 240: 180x320
+    # is seen at 240x427, 240x180 at 320x240.
+    [(slice(30, 210), slice(None), (2, 30, 54)), (slice(None), slice(70, 250), (2, 40, 30))],
     ids=["16:9", "portrait"],
 )
-def test_the_bundled_model_serves_letterboxed_uploads(
+def test_the_bundled_model_serves_uploads_of_other_shapes(
     client, rows: slice, cols: slice, gate_shape: tuple[int, int, int]
 ) -> None:
     """The sim scene cropped to 16:9 and to portrait, through the API: detections in upload
