@@ -149,21 +149,9 @@ def model_card(
     run_info = json.loads(run_file.read_text()) if run_file.exists() else {}
     settings = meta.get("settings", {})
     segments = segments_of(meta, run_info)
-    if "settings" not in meta and segments:  # a committed weights file: its last segment's run
-        last = segments[-1]
-        train = {"path": last.get("data"), "seed": last.get("data_seed")}
-        run_info = {
-            "command": last.get("command"),
-            "data": {"train": train | {"generator": last.get("data_generator")}},
-            "train_scenes": last.get("train_scenes"),
-        }
-        ran = settings_of_command(last.get("command") or "")
-        settings = {
-            "batch_size": last.get("batch_size"),
-            "seed": ran.seed if ran else None,
-            "dynamic_ensemble": not ran.no_dynamic_ensemble if ran else None,
-        }
-        meta = {**meta, "hardware": last.get("hardware")}
+    if "settings" not in meta and segments:  # a committed weights file: no run of its own
+        run_info, settings = _last_segment_run(segments[-1])
+        meta = {**meta, "hardware": segments[-1].get("hardware")}
     return {
         "name": name,
         "version": version,
@@ -191,6 +179,24 @@ def model_card(
         },
         "evaluation": {},
     }
+
+
+def _last_segment_run(last: dict[str, Any]) -> tuple[dict[str, Any], dict[str, Any]]:
+    """The run info and settings a card names, from the last segment behind a weights file; its
+    command line is its settings (parsed by train's own parser)."""
+    train = {k: last.get(f) for k, f in (("path", "data"), ("seed", "data_seed"))}
+    run_info = {
+        "command": last.get("command"),
+        "data": {"train": train | {"generator": last.get("data_generator")}},
+        "train_scenes": last.get("train_scenes"),
+    }
+    ran = settings_of_command(last.get("command") or "")
+    settings = {
+        "batch_size": last.get("batch_size"),
+        "seed": ran.seed if ran else None,
+        "dynamic_ensemble": not ran.no_dynamic_ensemble if ran else None,
+    }
+    return run_info, settings
 
 
 def write_card(card: dict[str, Any], path: Path) -> None:
