@@ -49,6 +49,7 @@ def test_model_info_fits_a_fixed_model_by_letterbox_and_a_dynamic_one_at_its_sha
     assert (wide.input_width, wide.input_height, wide.content_width) == (432, 240, 427)
     tall = dynamic.letterbox(1280, 720, short_side=480)
     assert (tall.input_width, tall.input_height) == (864, 480)
+    assert (fixed.input_label, dynamic.input_label) == ("320x240", "any shape, short side 240")
 
 
 def test_training_reframes_scenes_to_other_camera_shapes() -> None:

@@ -69,7 +69,7 @@ def load_served_model(settings: Settings, clock: LoadClock) -> ServedModel:
         )
     served = ServedModel(OwnedOutputs(m), sha, card, risk, time.perf_counter() - t0)
     log.info(
-        "model %s %s (%s, %s) loaded from %s and warmed in %.2f s; sha256 %s; input %dx%d; "
+        "model %s %s (%s, %s) loaded from %s and warmed in %.2f s; sha256 %s; input %s; "
         "%d intra-op threads",
         m.info.name,
         m.info.version,
@@ -78,8 +78,7 @@ def load_served_model(settings: Settings, clock: LoadClock) -> ServedModel:
         m.info.path,
         served.load_s,
         sha,
-        m.info.input_width,
-        m.info.input_height,
+        m.info.input_label,
         settings.intra_op_threads,
     )
     return served

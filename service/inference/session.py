@@ -66,6 +66,13 @@ class ModelInfo:
         """``short_side`` for a dynamic-input model, None for a fixed-input one (letterboxed)."""
         return self.short_side if self.input_stride is not None else None
 
+    @property
+    def input_label(self) -> str:
+        """The input as logs and operators read it: WxH, or any shape at its short side."""
+        if self.input_stride is None:
+            return f"{self.input_width}x{self.input_height}"
+        return f"any shape, short side {self.short_side}"
+
     def letterbox(self, width: int, height: int, short_side: int | None = None) -> Letterbox:
         """How a ``width`` x ``height`` upload maps into this model's input: at its own aspect
         ratio with ``short_side`` (default ``self.short_side``) for a dynamic-input model, else
