@@ -45,13 +45,18 @@ def read_meta(path: str | Path) -> dict[str, Any]:
     return metadata(read_checkpoint(path))
 
 
+def is_weights_file(meta: dict[str, Any]) -> bool:
+    """Whether ``meta`` is a committed weights file's: its segments, no run of its own."""
+    return "settings" not in meta and bool(meta.get("segments"))
+
+
 def is_complete(meta: dict[str, Any]) -> bool:
     """Whether the run finished its schedule: all its steps, or its whole time budget.
 
     False for a snapshot of a run still in progress; True for a committed weights file (its
     segments, no run of its own: the schedule behind it is finished).
     """
-    if "settings" not in meta and meta.get("segments"):
+    if is_weights_file(meta):
         return True
     settings = meta.get("settings", {})
     steps, budget = settings.get("steps"), settings.get("time_budget_s")
@@ -131,8 +136,7 @@ class RunInfo:
     @classmethod
     def from_meta(cls, path: str | Path, meta: dict[str, Any]) -> RunInfo:
         segments = meta.get("segments") or []
-        if "step" not in meta and segments:
-            # A committed weights file: no run of its own, the finished schedule behind it.
+        if is_weights_file(meta):  # the finished schedule behind it, no run of its own
             steps = sum(s.get("steps") or 0 for s in segments)
             return cls(
                 path=str(path),

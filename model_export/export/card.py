@@ -14,7 +14,7 @@ import json
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-from model_export.checkpoint.meta import card_segments, is_complete, segments_of
+from model_export.checkpoint.meta import card_segments, is_complete, is_weights_file, segments_of
 from model_export.common.plain import from_plain
 from model_export.evaluation.metrics import EvalReport
 from model_export.evaluation.shapes import ShapeRow, render
@@ -149,7 +149,7 @@ def model_card(
     run_info = json.loads(run_file.read_text()) if run_file.exists() else {}
     settings = meta.get("settings", {})
     segments = segments_of(meta, run_info)
-    if "settings" not in meta and segments:  # a committed weights file: no run of its own
+    if is_weights_file(meta):
         run_info, settings = _last_segment_run(segments[-1])
         meta = {**meta, "hardware": segments[-1].get("hardware")}
     return {
